@@ -1,0 +1,113 @@
+"""The one interface every image sequence offers: ours on disk, TUM RGB-D, KITTI, in memory.
+
+Conventions (shared/DESIGN.md): RGB frames float32 in [0, 1], (H, W, 3); depth float32 metres,
+(H, W), 0 where invalid; poses ``T_w_c`` float64 (4, 4) mapping camera points into the world;
+camera frame x right, y down, z forward; ``K`` float64 (3, 3) pinhole intrinsics of the left
+(reference) camera. Frame access is lazy: readers load a frame when it is asked for.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Iterator
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+@runtime_checkable
+class Sequence(Protocol):
+    """A camera sequence with ground-truth poses and (where known) depth.
+
+    Attributes:
+      name: a short name (folder name for sequences on disk).
+      K: float64 (3, 3) intrinsics, pixels.
+      image_size: (width, height) in pixels.
+      fps: frames per second.
+      timestamps: float64 (N,) seconds.
+      poses: float64 (N, 4, 4) ``T_w_c``; NaN-filled where a frame has no ground truth.
+      baseline: stereo baseline in metres, or None for a monocular sequence.
+    """
+
+    name: str
+    K: np.ndarray
+    image_size: tuple[int, int]
+    fps: float
+    timestamps: np.ndarray
+    poses: np.ndarray
+    baseline: float | None
+
+    def __len__(self) -> int: ...
+
+    def rgb(self, i: int) -> np.ndarray:
+        """Frame i, float32 (H, W, 3) in [0, 1]."""
+        ...
+
+    def grey(self, i: int) -> np.ndarray:
+        """Frame i as grey, float32 (H, W) in [0, 1] (ITU-R BT.601 luma)."""
+        ...
+
+    def depth(self, i: int) -> np.ndarray | None:
+        """Exact (sensor or rendered) depth of frame i, float32 (H, W) metres, or None."""
+        ...
+
+    def stereo_depth(self, i: int) -> np.ndarray | None:
+        """Depth from the stereo pair (the paper's ground truth), float32 (H, W), or None."""
+        ...
+
+
+def rgb_to_grey(rgb: np.ndarray) -> np.ndarray:
+    """BT.601 luma of float RGB (..., 3) -> (...), same dtype as OpenCV's ``COLOR_RGB2GRAY``."""
+    rgb = np.asarray(rgb, np.float32)
+    return (rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114).astype(np.float32)
+
+
+@dataclasses.dataclass
+class InMemorySequence:
+    """A :class:`Sequence` whose frames are arrays in memory or produced by callables."""
+
+    name: str
+    K: np.ndarray
+    image_size: tuple[int, int]
+    fps: float
+    timestamps: np.ndarray
+    poses: np.ndarray
+    baseline: float | None = None
+    frames: np.ndarray | Callable[[int], np.ndarray] | None = None  # (N, H, W, 3) or i -> frame
+    depths: np.ndarray | Callable[[int], np.ndarray] | None = None
+    stereo_depths: np.ndarray | Callable[[int], np.ndarray] | None = None
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.timestamps)
+
+    @staticmethod
+    def _get(src, i: int):
+        if src is None:
+            return None
+        return src(i) if callable(src) else src[i]
+
+    def _check(self, i: int) -> int:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"{self.name}: frame {i} out of range (0..{len(self) - 1})")
+        return i % len(self)
+
+    def rgb(self, i: int) -> np.ndarray:
+        return np.asarray(self._get(self.frames, self._check(i)), np.float32)
+
+    def grey(self, i: int) -> np.ndarray:
+        return rgb_to_grey(self.rgb(i))
+
+    def depth(self, i: int) -> np.ndarray | None:
+        d = self._get(self.depths, self._check(i))
+        return None if d is None else np.asarray(d, np.float32)
+
+    def stereo_depth(self, i: int) -> np.ndarray | None:
+        d = self._get(self.stereo_depths, self._check(i))
+        return None if d is None else np.asarray(d, np.float32)
+
+
+def iter_frames(seq: Sequence, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
+    """Yields RGB frames ``start..stop-1`` of ``seq``."""
+    for i in range(start, len(seq) if stop is None else stop):
+        yield seq.rgb(i)
