@@ -235,7 +235,7 @@ class GroupedConv(nn.Module):
             y = jnp.concatenate([conv(xi, ki) for xi, ki in zip(xs, ks, strict=True)], axis=-1)
         else:
             raise ValueError(f"unknown group_impl {self.impl!r}; use 'split' or 'xla'")
-        return y + bias.astype(self.dtype)
+        return y + bias.astype(self.dtype).reshape(1, 1, 1, -1)
 
 
 class AlexNetStack(nn.Module):
@@ -387,9 +387,7 @@ def count_params(tree: Any) -> int:
 def abstract_stack_params(config: StackConfig, in_channels: int, size: int) -> Mapping[str, Any]:
     """Parameter shapes of one stack at input (size, size, in_channels), via ``eval_shape``."""
     x = jax.ShapeDtypeStruct((1, size, size, in_channels), jnp.float32)
-    shapes = jax.eval_shape(
-        lambda x: AlexNetStack(config).init(jax.random.PRNGKey(0), x), x
-    )
+    shapes = jax.eval_shape(lambda x: AlexNetStack(config).init(jax.random.PRNGKey(0), x), x)
     return shapes["params"]
 
 

@@ -1,0 +1,153 @@
+"""Checkpoints: one orbax ``CheckpointManager`` per run, config saved beside the state as JSON.
+
+Layout of a run folder ``workdir``::
+
+    workdir/ckpt/<step>/state/   the TrainState (orbax StandardSave)
+    workdir/ckpt/<step>/config/  the run's config (orbax JsonSave)
+
+``restore`` puts the latest (or a given) step into an *abstract* state (``jax.eval_shape`` of the
+init function), after checking that the saved config agrees with the current one on the keys
+that fix the shapes (by default ``model``) and that every parameter has the saved shape; a
+mismatch raises :class:`CheckpointMismatchError` naming the folder and the first differences.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+from introspect_jax.configs import Config
+
+
+class CheckpointMismatchError(ValueError):
+    """The checkpoint on disk does not fit the current config or state."""
+
+
+def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
+    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
+    return {jax.tree_util.keystr(p): tuple(getattr(x, "shape", ())) for p, x in flat}
+
+
+class Checkpointer:
+    """Saves every ``save_every`` steps, keeps ``max_to_keep``, restores the latest.
+
+    Args:
+      workdir: the run folder (checkpoints go to ``workdir/ckpt``).
+      config: the run's config (a :class:`Config` or a JSON-able dict), saved with every step.
+      save_every: save when ``step % save_every == 0`` (``save(force=True)`` always saves).
+      max_to_keep: number of checkpoints kept on disk.
+      compatible_keys: top-level config keys that must be equal to restore (shape-defining).
+    """
+
+    def __init__(
+        self,
+        workdir: str | os.PathLike,
+        *,
+        config: Config | Mapping[str, Any] | None = None,
+        save_every: int = 1000,
+        max_to_keep: int = 3,
+        compatible_keys: Sequence[str] = ("model",),
+    ):
+        self.directory = os.path.abspath(os.path.join(os.fspath(workdir), "ckpt"))
+        if isinstance(config, Config):
+            config = config.to_dict()
+        self.config = dict(config or {})
+        self.save_every = int(save_every)
+        self.compatible_keys = tuple(compatible_keys)
+        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+        handlers = {
+            "state": ocp.StandardCheckpointHandler(),
+            "config": ocp.JsonCheckpointHandler(),
+        }
+        self._mngr = ocp.CheckpointManager(self.directory, options=options, item_handlers=handlers)
+
+    def latest_step(self) -> int | None:
+        return self._mngr.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self._mngr.all_steps())
+
+    def save(self, step: int, state: Any, *, force: bool = False) -> bool:
+        """Saves ``state`` at ``step`` if due (or ``force``); returns whether it saved."""
+        step = int(step)
+        if not force and (self.save_every <= 0 or step % self.save_every):
+            return False
+        if step in self._mngr.all_steps():
+            return False
+        args = ocp.args.Composite(
+            state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(self.config)
+        )
+        return bool(self._mngr.save(step, args=args, force=True))
+
+    def saved_config(self, step: int | None = None) -> dict[str, Any]:
+        step = self._resolve(step)
+        restored = self._mngr.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+        return dict(restored["config"])
+
+    def _resolve(self, step: int | None) -> int:
+        step = self.latest_step() if step is None else int(step)
+        if step is None or step not in self._mngr.all_steps():
+            raise FileNotFoundError(
+                f"no checkpoint{'' if step is None else f' at step {step}'} in {self.directory}"
+            )
+        return step
+
+    def check_compatible(self, abstract_state: Any, step: int | None = None) -> None:
+        """Raises :class:`CheckpointMismatchError` if config or shapes differ from the saved."""
+        step = self._resolve(step)
+        saved = self.saved_config(step)
+        for key in self.compatible_keys:
+            a, b = saved.get(key), self.config.get(key)
+            if a != b:
+                raise CheckpointMismatchError(
+                    f"checkpoint {self.directory}/{step}: config '{key}' differs from the current "
+                    f"run's.\n  saved:   {json.dumps(a, sort_keys=True)}\n  current: "
+                    f"{json.dumps(b, sort_keys=True)}\nUse a new --workdir, or the saved config."
+                )
+        meta = self._mngr.item_metadata(step)["state"]
+        tree = getattr(meta, "tree", meta)
+        has_params = hasattr(abstract_state, "params")
+        if has_params and not (isinstance(tree, Mapping) and "params" in tree):
+            raise CheckpointMismatchError(
+                f"checkpoint {self.directory}/{step} holds no training state with 'params'"
+            )
+        want = _shapes(abstract_state.params if has_params else abstract_state)
+        got = _shapes(tree["params"] if has_params else tree)
+        diffs = [
+            f"{k}: saved {got.get(k, 'missing')} vs current {want.get(k, 'missing')}"
+            for k in sorted(set(want) | set(got))
+            if got.get(k) != want.get(k)
+        ]
+        if diffs:
+            more = f"\n  ... and {len(diffs) - 8} more" if len(diffs) > 8 else ""
+            raise CheckpointMismatchError(
+                f"checkpoint {self.directory}/{step} does not fit the model:\n  "
+                + "\n  ".join(diffs[:8])
+                + more
+            )
+
+    def restore(self, abstract_state: Any, step: int | None = None) -> Any:
+        """Restores step ``step`` (default: latest) into the structure of ``abstract_state``."""
+        step = self._resolve(step)
+        self.check_compatible(abstract_state, step)
+        try:
+            restored = self._mngr.restore(
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state))
+            )
+        except Exception as e:  # orbax raises various types for damaged files
+            raise CheckpointMismatchError(
+                f"cannot restore checkpoint {self.directory}/{step}: {e}"
+            ) from e
+        return restored["state"]
+
+    def wait(self) -> None:
+        self._mngr.wait_until_finished()
+
+    def close(self) -> None:
+        self._mngr.wait_until_finished()
+        self._mngr.close()

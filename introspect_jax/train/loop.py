@@ -1,0 +1,160 @@
+"""The training loop: init or resume, jitted steps, logging, evaluation, checkpoints.
+
+The loop is generic: an experiment gives an ``init_fn(key) -> params``, a loss function (see
+``introspect_jax.train.steps``), an optimiser, and ``batches(start_step)``, an iterator of the
+batches for steps ``start_step, start_step + 1, ...``. Making the data a function of the step is
+what lets a resumed run see the very batches the uninterrupted run would have seen; together
+with the RNG folded by step, a run resumed from its checkpoint ends with the same parameters.
+
+Safety: the step reports whether loss and gradients were finite; the loop folds that flag on the
+device every step (no host sync) and checks it before every log, evaluation and checkpoint. A
+non-finite loss raises :class:`NonFiniteLossError` naming the step window and the last good
+checkpoint, which is never overwritten with the bad state. A ``KeyboardInterrupt`` saves the
+current (finite) state before it propagates, so no work is lost.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from introspect_jax.configs import Config
+from introspect_jax.train.checkpoint import Checkpointer
+from introspect_jax.train.metrics import MetricsWriter
+from introspect_jax.train.state import TrainState
+from introspect_jax.train.steps import LossFn, make_train_step
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig(Config):
+    """Length, logging, evaluation and checkpointing of a training run."""
+
+    total_steps: int = 1000  # number of optimiser updates
+    batch_size: int = 32  # examples per step (all devices together)
+    log_every: int = 50  # steps between metric writes
+    eval_every: int = 500  # steps between evaluations (0 = only at the end)
+    checkpoint_every: int = 500  # steps between checkpoints (and one at the end)
+    keep_checkpoints: int = 3  # checkpoints kept on disk
+    seed: int = 0  # base PRNG seed (init and per-step keys derive from it)
+
+
+class NonFiniteLossError(FloatingPointError):
+    """Training produced a NaN or infinite loss or gradient."""
+
+
+def train_loop(
+    *,
+    workdir: str | os.PathLike,
+    loop: LoopConfig,
+    init_fn: Callable[[jax.Array], Any],
+    loss_fn: LossFn,
+    optimizer: optax.GradientTransformation,
+    batches: Callable[[int], Iterator[Any]],
+    eval_fn: Callable[[TrainState], dict[str, Any]] | None = None,
+    config: Config | None = None,
+    progress: bool = True,
+    desc: str = "train",
+) -> TrainState:
+    """Trains to ``loop.total_steps``, resuming from the latest checkpoint in ``workdir``.
+
+    Args:
+      workdir: run folder (checkpoints, ``config.json``, TensorBoard, ``metrics.jsonl``).
+      loop: the loop's config.
+      init_fn: ``key -> params``.
+      loss_fn: ``(params, batch, key, *, train) -> (loss, metrics)``.
+      optimizer: an optax transformation.
+      batches: ``start_step -> iterator`` of batches from that step on.
+      eval_fn: ``state -> metrics`` run every ``loop.eval_every`` steps and at the end.
+      config: the experiment's whole config, saved as ``config.json`` and with every checkpoint
+        (its ``model`` entry must match to resume).
+    Returns:
+      The final :class:`TrainState`.
+    Raises:
+      NonFiniteLossError: on a NaN/inf loss or gradient (the last good checkpoint is kept).
+      CheckpointMismatchError: ``workdir`` holds a checkpoint of another model.
+    """
+    workdir = os.fspath(workdir)
+    os.makedirs(workdir, exist_ok=True)
+    cfg_dict = config.to_dict() if config is not None else {"loop": loop.to_dict()}
+    with open(os.path.join(workdir, "config.json"), "w", encoding="utf-8") as f:
+        f.write(config.to_json() if config is not None else loop.to_json())
+
+    init_key, step_key = jax.random.split(jax.random.PRNGKey(loop.seed))
+    create = lambda k: TrainState.create(init_fn(k), optimizer)
+    ckpt = Checkpointer(
+        workdir,
+        config=cfg_dict,
+        save_every=loop.checkpoint_every,
+        max_to_keep=loop.keep_checkpoints,
+    )
+    start = ckpt.latest_step()
+    if start is not None:
+        state = ckpt.restore(jax.eval_shape(create, init_key))
+        start = int(state.step)
+    else:
+        state = jax.jit(create)(init_key)
+        start = 0
+
+    train_step = make_train_step(loss_fn, optimizer)
+    writer = MetricsWriter(
+        workdir,
+        total_steps=loop.total_steps,
+        initial_step=start,
+        examples_per_step=loop.batch_size,
+        progress=progress,
+        desc=desc,
+    )
+    last_good = start if ckpt.latest_step() is not None else None
+    window_start = start
+    finite = jnp.ones((), jnp.float32)
+    metrics: dict[str, jax.Array] = {}
+
+    def check_finite(step: int) -> None:
+        if float(finite) < 1.0:
+            where = f"a checkpoint at step {last_good} in {ckpt.directory}" if last_good else "none"
+            raise NonFiniteLossError(
+                f"non-finite loss or gradient between steps {window_start + 1} and {step} "
+                f"(last loss {float(metrics.get('loss', jnp.nan)):.4g}); training stopped. "
+                f"Last good checkpoint: {where}. Lower the learning rate or check the data."
+            )
+
+    step = start
+    try:
+        data = batches(start)
+        while step < loop.total_steps:
+            batch = next(data)
+            state, metrics = train_step(state, batch, step_key)
+            finite = finite * metrics["finite"]
+            step += 1
+            writer.advance(step)
+            last = step == loop.total_steps
+            do_log = loop.log_every > 0 and step % loop.log_every == 0
+            do_eval = eval_fn is not None and (
+                last or (loop.eval_every > 0 and step % loop.eval_every == 0)
+            )
+            do_ckpt = last or (loop.checkpoint_every > 0 and step % loop.checkpoint_every == 0)
+            if do_log or do_eval or do_ckpt:
+                check_finite(step)
+                window_start = step
+            if do_log or last:
+                writer.write(step, {k: v for k, v in metrics.items() if k != "finite"})
+            if do_eval:
+                writer.write(step, eval_fn(state), prefix="eval")
+            if do_ckpt and ckpt.save(step, state, force=last):
+                last_good = step
+    except KeyboardInterrupt:
+        if step > start and float(finite) >= 1.0:
+            ckpt.save(step, state, force=True)
+        raise
+    except StopIteration as e:
+        raise RuntimeError(f"the data ran out at step {step} of {loop.total_steps}") from e
+    finally:
+        ckpt.close()
+        writer.close()
+    return state

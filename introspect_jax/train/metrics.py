@@ -1,0 +1,84 @@
+"""Metrics: TensorBoard (tensorboardX), a JSONL log and a tqdm progress bar, in one writer."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import tqdm
+from tensorboardX import SummaryWriter
+
+
+class MetricsWriter:
+    """Writes scalars to ``workdir/tb`` and ``workdir/metrics.jsonl``; drives a progress bar.
+
+    Args:
+      workdir: run folder.
+      total_steps: the loop's last step (for the bar).
+      initial_step: the step the loop starts at (after a resume).
+      examples_per_step: for the throughput shown on the bar (examples/s).
+      progress: show the tqdm bar (off in tests).
+    """
+
+    def __init__(
+        self,
+        workdir: str | os.PathLike,
+        *,
+        total_steps: int,
+        initial_step: int = 0,
+        examples_per_step: int = 1,
+        progress: bool = True,
+        desc: str = "train",
+    ):
+        workdir = os.fspath(workdir)
+        os.makedirs(workdir, exist_ok=True)
+        self._tb = SummaryWriter(os.path.join(workdir, "tb"))
+        self._jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a", encoding="utf-8")  # noqa: SIM115
+        self._bar = tqdm.tqdm(
+            total=total_steps,
+            initial=initial_step,
+            desc=desc,
+            disable=not progress,
+            dynamic_ncols=True,
+        )
+        self._examples = examples_per_step
+        self._last_step = initial_step
+        self._last_time = time.perf_counter()
+
+    def write(self, step: int, scalars: Mapping[str, Any], *, prefix: str = "train") -> dict:
+        """Writes ``scalars`` at ``step`` under ``prefix/`` and returns them as floats."""
+        values = {k: float(np.asarray(v)) for k, v in scalars.items()}
+        for k, v in values.items():
+            self._tb.add_scalar(f"{prefix}/{k}", v, step)
+        record = {"step": int(step), "prefix": prefix, "time": time.time(), **values}
+        self._jsonl.write(json.dumps({k: _jsonable(v) for k, v in record.items()}) + "\n")
+        self._jsonl.flush()
+        if prefix == "train":
+            now = time.perf_counter()
+            dt = max(now - self._last_time, 1e-9)
+            rate = (step - self._last_step) * self._examples / dt
+            self._last_step, self._last_time = step, now
+            post = {k: f"{v:.4g}" for k, v in values.items() if k in ("loss", "accuracy")}
+            post["ex/s"] = f"{rate:.1f}"
+            self._bar.set_postfix(post, refresh=False)
+        return values
+
+    def advance(self, step: int) -> None:
+        """Moves the bar to ``step``."""
+        self._bar.update(max(0, step - self._bar.n))
+
+    def close(self) -> None:
+        self._bar.close()
+        self._tb.close()
+        self._jsonl.close()
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return str(v)
+    return v

@@ -1,0 +1,38 @@
+"""Every experiment script runs for a step or two in tmp_path, and resumes."""
+
+import importlib.util
+import pathlib
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_train_two_stack_script(tmp_path, capsys):
+    mod = _load("train_two_stack")
+    args = [
+        "--preset",
+        "smoke",
+        "--workdir",
+        str(tmp_path),
+        "--no-progress",
+        "--set",
+        "loop.total_steps=2",
+        "--set",
+        "loop.checkpoint_every=1",
+    ]
+    metrics = mod.main(args)
+    assert set(metrics) == {"loss", "accuracy"}
+    assert (tmp_path / "ckpt" / "2").is_dir()
+    # Resumed with more steps: continues from step 2.
+    mod.main(args[:-4] + ["--set", "loop.total_steps=3"])
+    assert (tmp_path / "ckpt" / "3").is_dir()
+    with pytest.raises(SystemExit, match="no field"):
+        mod.main(["--preset", "smoke", "--workdir", str(tmp_path), "--set", "loop.steps=1"])
