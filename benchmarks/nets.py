@@ -1,0 +1,194 @@
+"""Forward and train-step throughput of the two-stack AlexNet, JAX vs the same net in PyTorch.
+
+    python benchmarks/nets.py                       # paper size, batch 8 and 32
+    python benchmarks/nets.py --batch-sizes 8 --iters 3 --preset demo
+
+Prints one table: examples/s (an example = one 227x227 RGB frame + one 20-channel flow stack)
+for the forward pass (inference, no dropout) and for a full SGD-momentum train step (forward,
+backward, update), with JAX's compile times separately; when torch is importable, the same
+architecture in PyTorch (Caffe layout: LRN, grouped conv2/4/5, ceil pooling) side by side, and
+the ratio JAX / PyTorch (above 1 = JAX faster). Timings are medians over ``--iters`` runs after
+one warm-up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from introspect_jax.models.alexnet import TwoStackAlexNet, two_stack_preset
+from introspect_jax.train import OptimConfig, TrainState, make_optimizer, make_train_step
+from introspect_jax.train.two_stack import classification_fns
+
+
+def _median_time(fn, iters: int) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(iters):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def bench_jax(cfg, batch: int, iters: int) -> dict:
+    model = TwoStackAlexNet(cfg)
+    s, L = cfg.image_size, cfg.flow_length
+    rng = np.random.default_rng(0)
+    data = {
+        "frame": jnp.asarray(rng.uniform(size=(batch, s, s, 3)), jnp.float32),
+        "flow": jnp.asarray(rng.normal(size=(batch, s, s, 2 * L)), jnp.float32),
+        "label": jnp.asarray(rng.integers(0, cfg.num_classes, batch), jnp.int32),
+    }
+    params = jax.jit(model.init)(jax.random.PRNGKey(0), data["frame"][:1], data["flow"][:1])[
+        "params"
+    ]
+    loss_fn, _ = classification_fns(model)
+    opt = make_optimizer(OptimConfig(learning_rate=1e-3, schedule="constant"))
+    state = TrainState.create(params, opt)
+    key = jax.random.PRNGKey(1)
+
+    fwd = jax.jit(lambda p, f, w: model.apply({"params": p}, f, w)[0])
+    t = time.perf_counter()
+    fwd_c = fwd.lower(params, data["frame"], data["flow"]).compile()
+    fwd_compile = time.perf_counter() - t
+    fwd_time = _median_time(
+        lambda: fwd_c(params, data["frame"], data["flow"]).block_until_ready(), iters
+    )
+
+    step = make_train_step(loss_fn, opt)
+    t = time.perf_counter()
+    step_c = step.lower(state, data, key).compile()
+    step_compile = time.perf_counter() - t
+    box = [state]
+
+    def run_step():
+        box[0], m = step_c(box[0], data, key)
+        m["loss"].block_until_ready()
+
+    step_time = _median_time(run_step, iters)
+    return {
+        "fwd": batch / fwd_time,
+        "train": batch / step_time,
+        "fwd_compile": fwd_compile,
+        "train_compile": step_compile,
+    }
+
+
+def _torch_two_stack(cfg, torch):
+    nn = torch.nn
+
+    def stack(cin):
+        w = cfg.spatial.width
+        c = [max(2, int(round(f * w / 2)) * 2) for f in (96, 256, 384, 384, 256)]
+        return nn.Sequential(
+            nn.Conv2d(cin, c[0], 11, 4), nn.ReLU(), nn.LocalResponseNorm(5, 1e-4, 0.75, 1.0),
+            nn.MaxPool2d(3, 2, ceil_mode=True),
+            nn.Conv2d(c[0], c[1], 5, padding=2, groups=2), nn.ReLU(),
+            nn.LocalResponseNorm(5, 1e-4, 0.75, 1.0), nn.MaxPool2d(3, 2, ceil_mode=True),
+            nn.Conv2d(c[1], c[2], 3, padding=1), nn.ReLU(),
+            nn.Conv2d(c[2], c[3], 3, padding=1, groups=2), nn.ReLU(),
+            nn.Conv2d(c[3], c[4], 3, padding=1, groups=2), nn.ReLU(),
+            nn.MaxPool2d(3, 2, ceil_mode=True), nn.Flatten(),
+            nn.LazyLinear(cfg.spatial.fc_dim), nn.ReLU(), nn.Dropout(cfg.spatial.dropout),
+            nn.Linear(cfg.spatial.fc_dim, cfg.spatial.fc_dim), nn.ReLU(),
+            nn.Dropout(cfg.spatial.dropout),
+        )
+
+    class TwoStack(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.spatial = stack(3)
+            self.temporal = stack(2 * cfg.flow_length)
+            self.fc8 = nn.Linear(2 * cfg.spatial.fc_dim, cfg.feature_dim)
+            self.head = nn.Linear(cfg.feature_dim, cfg.num_classes)
+
+        def forward(self, frame, flow):
+            h = torch.cat([self.spatial(frame), self.temporal(flow)], 1)
+            return self.head(torch.relu(self.fc8(h)))
+
+    return TwoStack()
+
+
+def bench_torch(cfg, batch: int, iters: int) -> dict | None:
+    try:
+        import torch
+    except ImportError:
+        return None
+    torch.manual_seed(0)
+    s, L = cfg.image_size, cfg.flow_length
+    net = _torch_two_stack(cfg, torch)
+    frame = torch.rand(batch, 3, s, s)
+    flow = torch.randn(batch, 2 * L, s, s)
+    label = torch.randint(0, cfg.num_classes, (batch,))
+    with torch.no_grad():
+        net(frame[:1], flow[:1])  # materialise the lazy fc6
+    opt = torch.optim.SGD(net.parameters(), lr=1e-3, momentum=0.9, weight_decay=5e-4)
+    loss_fn = torch.nn.CrossEntropyLoss()
+
+    def fwd():
+        net.eval()
+        with torch.no_grad():
+            net(frame, flow)
+
+    def step():
+        net.train()
+        opt.zero_grad(set_to_none=True)
+        loss = loss_fn(net(frame, flow), label)
+        loss.backward()
+        opt.step()
+
+    return {
+        "fwd": batch / _median_time(fwd, iters),
+        "train": batch / _median_time(step, iters),
+        "threads": torch.get_num_threads(),
+        "version": torch.__version__,
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--preset", default="paper", choices=["smoke", "demo", "paper"])
+    p.add_argument("--batch-sizes", type=int, nargs="+", default=[8, 32])
+    p.add_argument("--iters", type=int, default=5)
+    p.add_argument("--group-impl", default="split", choices=["split", "xla"])
+    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--no-torch", action="store_true")
+    args = p.parse_args(argv)
+
+    cfg = two_stack_preset(args.preset, num_classes=2)
+    stack = cfg.spatial.replace(group_impl=args.group_impl, dtype=args.dtype)
+    cfg = cfg.replace(spatial=stack, temporal=stack)
+    dev = jax.devices()[0]
+    print(f"# two-stack AlexNet ({args.preset}: {cfg.image_size}px, 2L={2 * cfg.flow_length}, "
+          f"d={cfg.feature_dim}), group_impl={args.group_impl}, dtype={args.dtype}")
+    print(f"# device: {dev.platform} {dev.device_kind}, {os.cpu_count()} CPUs, "
+          f"{platform.processor() or platform.machine()}; jax {jax.__version__}; "
+          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+    rows = []
+    for b in args.batch_sizes:
+        j = bench_jax(cfg, b, args.iters)
+        t = None if args.no_torch else bench_torch(cfg, b, args.iters)
+        rows.append((b, j, t))
+    if rows and rows[0][2]:
+        print(f"# torch {rows[0][2]['version']}, {rows[0][2]['threads']} threads")
+    print()
+    print("| batch | pass | JAX ex/s | PyTorch ex/s | JAX / PyTorch | JAX compile s |")
+    print("|---:|---|---:|---:|---:|---:|")
+    for b, j, t in rows:
+        for kind, comp in (("forward", "fwd_compile"), ("train step", "train_compile")):
+            key = "fwd" if kind == "forward" else "train"
+            tv = f"{t[key]:.2f}" if t else "n/a"
+            ratio = f"{j[key] / t[key]:.2f}" if t else "n/a"
+            print(f"| {b} | {kind} | {j[key]:.2f} | {tv} | {ratio} | {j[comp]:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
