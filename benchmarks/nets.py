@@ -89,16 +89,27 @@ def _torch_two_stack(cfg, torch):
         w = cfg.spatial.width
         c = [max(2, int(round(f * w / 2)) * 2) for f in (96, 256, 384, 384, 256)]
         return nn.Sequential(
-            nn.Conv2d(cin, c[0], 11, 4), nn.ReLU(), nn.LocalResponseNorm(5, 1e-4, 0.75, 1.0),
+            nn.Conv2d(cin, c[0], 11, 4),
+            nn.ReLU(),
+            nn.LocalResponseNorm(5, 1e-4, 0.75, 1.0),
             nn.MaxPool2d(3, 2, ceil_mode=True),
-            nn.Conv2d(c[0], c[1], 5, padding=2, groups=2), nn.ReLU(),
-            nn.LocalResponseNorm(5, 1e-4, 0.75, 1.0), nn.MaxPool2d(3, 2, ceil_mode=True),
-            nn.Conv2d(c[1], c[2], 3, padding=1), nn.ReLU(),
-            nn.Conv2d(c[2], c[3], 3, padding=1, groups=2), nn.ReLU(),
-            nn.Conv2d(c[3], c[4], 3, padding=1, groups=2), nn.ReLU(),
-            nn.MaxPool2d(3, 2, ceil_mode=True), nn.Flatten(),
-            nn.LazyLinear(cfg.spatial.fc_dim), nn.ReLU(), nn.Dropout(cfg.spatial.dropout),
-            nn.Linear(cfg.spatial.fc_dim, cfg.spatial.fc_dim), nn.ReLU(),
+            nn.Conv2d(c[0], c[1], 5, padding=2, groups=2),
+            nn.ReLU(),
+            nn.LocalResponseNorm(5, 1e-4, 0.75, 1.0),
+            nn.MaxPool2d(3, 2, ceil_mode=True),
+            nn.Conv2d(c[1], c[2], 3, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(c[2], c[3], 3, padding=1, groups=2),
+            nn.ReLU(),
+            nn.Conv2d(c[3], c[4], 3, padding=1, groups=2),
+            nn.ReLU(),
+            nn.MaxPool2d(3, 2, ceil_mode=True),
+            nn.Flatten(),
+            nn.LazyLinear(cfg.spatial.fc_dim),
+            nn.ReLU(),
+            nn.Dropout(cfg.spatial.dropout),
+            nn.Linear(cfg.spatial.fc_dim, cfg.spatial.fc_dim),
+            nn.ReLU(),
             nn.Dropout(cfg.spatial.dropout),
         )
 
@@ -167,11 +178,15 @@ def main(argv: list[str] | None = None) -> None:
     stack = cfg.spatial.replace(group_impl=args.group_impl, dtype=args.dtype)
     cfg = cfg.replace(spatial=stack, temporal=stack)
     dev = jax.devices()[0]
-    print(f"# two-stack AlexNet ({args.preset}: {cfg.image_size}px, 2L={2 * cfg.flow_length}, "
-          f"d={cfg.feature_dim}), group_impl={args.group_impl}, dtype={args.dtype}")
-    print(f"# device: {dev.platform} {dev.device_kind}, {os.cpu_count()} CPUs, "
-          f"{platform.processor() or platform.machine()}; jax {jax.__version__}; "
-          f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
+    print(
+        f"# two-stack AlexNet ({args.preset}: {cfg.image_size}px, 2L={2 * cfg.flow_length}, "
+        f"d={cfg.feature_dim}), group_impl={args.group_impl}, dtype={args.dtype}"
+    )
+    print(
+        f"# device: {dev.platform} {dev.device_kind}, {os.cpu_count()} CPUs, "
+        f"{platform.processor() or platform.machine()}; jax {jax.__version__}; "
+        f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}"
+    )
     rows = []
     for b in args.batch_sizes:
         j = bench_jax(cfg, b, args.iters)

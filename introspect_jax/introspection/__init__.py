@@ -1,0 +1,1 @@
+"""Introspection: targets, metrics and the introspection model."""

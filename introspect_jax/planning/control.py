@@ -1,0 +1,191 @@
+"""A simple MAV model, pure pursuit, a PD controller, and the emergency maneuvers.
+
+World frame: z up (as ``introspect_jax.world``), metres, seconds. The MAV is a point mass with
+velocity and a yaw angle; the camera looks along the yaw heading, level (pitch and roll 0), so
+``T_w_c = world.flight.camera_pose(position, yaw)``.
+
+One control step at the camera rate (``dt = 1 / fps``):
+
+1. *Pure pursuit*: on the reference path (world-frame samples), find the closest sample and the
+   *carrot*, the first sample at least ``lookahead`` metres from the vehicle beyond it.
+2. *PD*: commanded acceleration ``a = kp * e_perp + kd * (v_des - v)`` with ``e_perp`` the
+   cross-track error (vector to the closest path point, its along-track part removed) and
+   ``v_des = speed * unit(carrot - p)``; ``|a|`` is clipped to ``max_accel``.
+3. *Yaw*: turns towards the direction of ``v_des`` at most ``max_yaw_rate``.
+4. Semi-implicit Euler: ``v += a dt``, ``p += v dt``; ``|v|`` clipped to ``max_speed``.
+
+*Emergency maneuvers* (paper §IV-D): pure translations in the image plane (no forward motion, no
+rotation: the two things a monocular VO fails on are rotation and exposure changes from turning
+towards the light) in 8 directions: up, down, left, right and the diagonals. The rule that picks
+one: the direction whose straight 3 s path keeps the most clearance from the current obstacle
+points, among those that keep the altitude within [min_altitude, max_altitude]; ties go to the
+first in the order up, up-left, up-right, left, right, down-left, down-right, down (up first:
+forest canopies leave most room above bushes, and climbing keeps the horizon in view).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.typing import ArrayLike
+
+from introspect_jax.configs import Config
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlConfig(Config):
+    """Vehicle limits and controller gains."""
+
+    speed: float = 1.5  # cruise speed, m/s (the paper's 1.5 m/s)
+    max_speed: float = 2.5  # m/s
+    max_accel: float = 3.0  # m/s^2
+    max_yaw_rate: float = 1.5  # rad/s
+    lookahead: float = 1.0  # pure-pursuit carrot distance, metres
+    kp: float = 4.0  # cross-track gain, 1/s^2
+    kd: float = 3.0  # velocity gain, 1/s
+    k_yaw: float = 3.0  # yaw gain, 1/s
+    emergency_duration: float = 3.0  # N = 3 s of emergency maneuver
+    emergency_speed: float = 0.5  # m/s of the translation
+    min_altitude: float = 0.8  # metres above the ground
+    max_altitude: float = 3.5  # metres
+
+
+class MAVState(NamedTuple):
+    """position float (3,) m, velocity float (3,) m/s, yaw float () rad (0 = +x, CCW)."""
+
+    position: jax.Array
+    velocity: jax.Array
+    yaw: jax.Array
+
+
+def initial_state(position: ArrayLike, yaw: float, speed: float = 0.0) -> MAVState:
+    p = jnp.asarray(position, jnp.float32)
+    y = jnp.asarray(yaw, jnp.float32)
+    v = speed * jnp.stack([jnp.cos(y), jnp.sin(y), 0.0 * y])
+    return MAVState(p, v.astype(jnp.float32), y)
+
+
+def camera_rotation(yaw: ArrayLike) -> jax.Array:
+    """``R_w_c`` (3, 3) of the level forward camera at ``yaw`` (columns: right, down, forward)."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    z = jnp.zeros_like(c)
+    right = jnp.stack([s, -c, z])
+    down = jnp.stack([z, z, z - 1.0])
+    fwd = jnp.stack([c, s, z])
+    return jnp.stack([right, down, fwd], axis=1)
+
+
+def body_to_world(paths_c: ArrayLike, state: MAVState) -> jax.Array:
+    """Body/camera-frame path samples (..., 3) -> world frame at the vehicle's pose."""
+    R = camera_rotation(state.yaw)
+    out = jnp.einsum("ij,...j->...i", R, paths_c, precision="highest")
+    return out + state.position.reshape((1,) * (out.ndim - 1) + (3,))
+
+
+def _wrap(a):
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def pursuit_targets(path_w: jax.Array, p: jax.Array, lookahead: float):
+    """Closest sample index, cross-track error vector, and carrot point on ``path_w`` (S, 3)."""
+    d = jnp.linalg.norm(path_w - p[None], axis=-1)
+    i = jnp.argmin(d)
+    s = path_w.shape[0]
+    idx = jnp.arange(s)
+    beyond = (idx >= i) & (d >= lookahead)
+    j = jnp.where(jnp.any(beyond), jnp.argmax(beyond), s - 1)
+    carrot = path_w[j]
+    # Cross-track error: to the closest point, along-track component removed.
+    nxt = path_w[jnp.minimum(i + 1, s - 1)]
+    prv = path_w[jnp.maximum(i - 1, 0)]
+    tan = nxt - prv
+    tan = tan / jnp.maximum(jnp.linalg.norm(tan), 1e-9)
+    e = path_w[i] - p
+    e_perp = e - jnp.dot(e, tan) * tan
+    return i, e_perp, carrot
+
+
+def control_step(
+    state: MAVState, path_w: ArrayLike, dt: float, cfg: ControlConfig = ControlConfig()
+) -> tuple[MAVState, dict[str, jax.Array]]:
+    """One pure-pursuit + PD step along ``path_w`` float (S, 3) (world frame).
+
+    Returns the new state and ``{"cross_track": float () m, "accel": float (3,)}``.
+    """
+    path_w = jnp.asarray(path_w, jnp.float32)
+    p, v, yaw = state
+    _, e_perp, carrot = pursuit_targets(path_w, p, cfg.lookahead)
+    to = carrot - p
+    v_des = cfg.speed * to / jnp.maximum(jnp.linalg.norm(to), 1e-6)
+    a = cfg.kp * e_perp + cfg.kd * (v_des - v)
+    na = jnp.linalg.norm(a)
+    a = a * jnp.minimum(1.0, cfg.max_accel / jnp.maximum(na, 1e-9))
+    v = v + a * dt
+    nv = jnp.linalg.norm(v)
+    v = v * jnp.minimum(1.0, cfg.max_speed / jnp.maximum(nv, 1e-9))
+    p = p + v * dt
+    yaw_des = jnp.arctan2(v_des[1], v_des[0])
+    horiz = jnp.linalg.norm(v_des[:2]) > 1e-3
+    rate = jnp.clip(cfg.k_yaw * _wrap(yaw_des - yaw), -cfg.max_yaw_rate, cfg.max_yaw_rate)
+    yaw = _wrap(yaw + jnp.where(horiz, rate, 0.0) * dt)
+    return MAVState(p, v, yaw), {"cross_track": jnp.linalg.norm(e_perp), "accel": a}
+
+
+# Emergency maneuvers: unit directions in the camera frame (x right, y down), in tie order.
+EMERGENCY_NAMES = (
+    "up",
+    "up_left",
+    "up_right",
+    "left",
+    "right",
+    "down_left",
+    "down_right",
+    "down",
+)
+_S = 1.0 / np.sqrt(2.0)
+EMERGENCY_DIRECTIONS_C = np.array(
+    [
+        [0.0, -1.0, 0.0],
+        [-_S, -_S, 0.0],
+        [_S, -_S, 0.0],
+        [-1.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [-_S, _S, 0.0],
+        [_S, _S, 0.0],
+        [0.0, 1.0, 0.0],
+    ]
+)
+
+
+def emergency_paths(cfg: ControlConfig = ControlConfig(), samples: int = 16) -> np.ndarray:
+    """The 8 straight translation paths in the camera frame, float64 (8, samples, 3)."""
+    length = cfg.emergency_speed * cfg.emergency_duration
+    s = np.linspace(0.0, length, samples)
+    return EMERGENCY_DIRECTIONS_C[:, None, :] * s[None, :, None]
+
+
+def choose_emergency(
+    points_c: ArrayLike,
+    valid: ArrayLike,
+    altitude: ArrayLike,
+    cfg: ControlConfig = ControlConfig(),
+) -> jax.Array:
+    """Index into ``EMERGENCY_NAMES`` by the rule of the module docstring.
+
+    Args:
+      points_c: float (P, 3) obstacle points in the camera frame; valid: bool (P,).
+      altitude: the vehicle's height above the ground, metres.
+    """
+    from introspect_jax.planning.collision import clearance
+
+    paths = jnp.asarray(emergency_paths(cfg), jnp.float32)
+    clear = clearance(paths, points_c, valid)
+    clear = jnp.minimum(clear, 1e3)
+    end_alt = altitude - paths[:, -1, 1]  # camera y is down
+    ok = (end_alt >= cfg.min_altitude) & (end_alt <= cfg.max_altitude)
+    score = jnp.where(ok, clear, -1.0 + clear * 1e-3)
+    return jnp.argmax(score).astype(jnp.int32)  # first maximum: the documented tie order
