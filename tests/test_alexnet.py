@@ -204,3 +204,4 @@ def test_stack_matches_pytorch_reference(layout):
             h = torch.relu(h @ w + b)
     ours, _ = stack.apply({"params": params}, jnp.asarray(x))
     np.testing.assert_allclose(np.asarray(ours), h.numpy(), rtol=2e-4, atol=2e-5)
+

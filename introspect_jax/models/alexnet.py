@@ -186,41 +186,11 @@ def adaptive_avg_pool(x: jax.Array, out_hw: tuple[int, int]) -> jax.Array:
     return jnp.einsum("ih,jw,nhwc->nijc", ph, pw, x, precision=jax.lax.Precision.HIGHEST)
 
 
-def _space_to_depth_conv(x: jax.Array, kernel: jax.Array, stride: int, padding: int) -> jax.Array:
-    """A stride-``s`` VALID convolution computed as a stride-1 one on a space-to-depth input.
-
-    ``y[i, j] = sum_{a, b} x[s i + a, s j + b] k[a, b]``; writing ``a = s p + q`` turns it into a
-    stride-1 convolution of ``ceil(k / s)`` taps over the (H / s, W / s, s * s * C) rearranged
-    input with the zero-padded, rearranged kernel. Same function, but XLA:CPU's gradient with
-    respect to the kernel of a strided convolution is many times slower than of this one.
-    """
-    n, h, w, c = x.shape
-    k, _, _, o = kernel.shape
-    s = stride
-    taps = -(-k // s)
-    x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
-    hp, wp = h + 2 * padding, w + 2 * padding
-    oh, ow = (hp - k) // s + 1, (wp - k) // s + 1
-    need_h, need_w = (oh - 1 + taps) * s, (ow - 1 + taps) * s
-    x = jnp.pad(x, ((0, 0), (0, max(0, need_h - hp)), (0, max(0, need_w - wp)), (0, 0)))
-    x = x[:, :need_h, :need_w]
-    x = x.reshape(n, need_h // s, s, need_w // s, s, c).transpose(0, 1, 3, 2, 4, 5)
-    x = x.reshape(n, need_h // s, need_w // s, s * s * c)
-    kp = jnp.pad(kernel, ((0, taps * s - k), (0, taps * s - k), (0, 0), (0, 0)))
-    kp = kp.reshape(taps, s, taps, s, c, o).transpose(0, 2, 1, 3, 4, 5)
-    kp = kp.reshape(taps, taps, s * s * c, o)
-    return jax.lax.conv_general_dilated(
-        x, kp, (1, 1), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
-    )
-
-
 class GroupedConv(nn.Module):
     """A convolution with Caffe's parameter layout ``kernel: (kh, kw, cin // groups, cout)``.
 
-    ``impl="split"`` runs one convolution per group and concatenates, and a strided
-    convolution as a stride-1 one on a space-to-depth input (both fast on XLA:CPU, also in the
-    gradient); ``impl="xla"`` uses ``feature_group_count`` and XLA's strided convolution. Both
-    compute the same function (tested).
+    ``impl="split"`` runs one convolution per group and concatenates (fast on XLA:CPU);
+    ``impl="xla"`` uses ``feature_group_count``. Both compute the same function (tested).
     """
 
     features: int
@@ -255,9 +225,7 @@ class GroupedConv(nn.Module):
             padding=[(self.padding, self.padding)] * 2,
             dimension_numbers=("NHWC", "HWIO", "NHWC"),
         )
-        if g == 1 and self.stride > 1 and self.impl != "xla":
-            y = _space_to_depth_conv(x, kernel, self.stride, self.padding)
-        elif g == 1:
+        if g == 1:
             y = conv(x, kernel)
         elif self.impl == "xla":
             y = conv(x, kernel, feature_group_count=g)
