@@ -1,0 +1,84 @@
+"""What the UCF-101 and HMDB-51 split readers share: line reading, errors, video lookup.
+
+See ``introspect_jax.data.ucf101`` and ``introspect_jax.data.hmdb51`` for the formats.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Sequence
+
+Entry = tuple[str, int]
+
+
+class SplitFileError(ValueError):
+    """A split or class-index file that is missing or malformed (names the file and line)."""
+
+
+def read_lines(path: str) -> list[tuple[int, str]]:
+    if not os.path.isfile(path):
+        raise SplitFileError(f"split file not found: {path}")
+    with open(path, "rb") as f:
+        raw = f.read()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise SplitFileError(f"{path}: not a text file ({e})") from e
+    out = []
+    for i, line in enumerate(text.splitlines(), 1):  # handles \r\n and \n
+        line = line.strip()
+        if line:
+            out.append((i, line))
+    if not out:
+        raise SplitFileError(f"{path}: the file is empty")
+    return out
+
+
+def check_split(split: int) -> int:
+    if split not in (1, 2, 3):
+        raise ValueError(f"split must be 1, 2 or 3, got {split!r}")
+    return split
+
+
+def resolve_video(video_root: str, rel: str) -> str | None:
+    """The file for ``rel`` under ``video_root``, matching names case-insensitively if needed."""
+    exact = os.path.join(video_root, rel)
+    if os.path.isfile(exact):
+        return exact
+    cur = video_root
+    for part in rel.replace("\\", "/").split("/"):
+        try:
+            names = os.listdir(cur)
+        except OSError:
+            return None
+        match = [n for n in names if n.lower() == part.lower()]
+        if not match:
+            return None
+        cur = os.path.join(cur, match[0])
+    return cur if os.path.isfile(cur) else None
+
+
+def drop_missing(entries: list[Entry], video_root: str | None, what: str) -> list[Entry]:
+    if video_root is None:
+        return entries
+    kept, missing = [], []
+    for rel, label in entries:
+        (kept if resolve_video(video_root, rel) else missing).append((rel, label))
+    if missing:
+        names = ", ".join(r for r, _ in missing[:5]) + (" ..." if len(missing) > 5 else "")
+        warnings.warn(
+            f"{what}: {len(missing)} of {len(entries)} listed videos are missing under "
+            f"{video_root}: {names}",
+            stacklevel=3,
+        )
+        print(f"{what}: {len(missing)} listed videos missing (left out)")
+    return kept
+
+
+def class_counts(entries: Sequence[Entry], num_classes: int) -> list[int]:
+    """Videos per class of a split list."""
+    counts = [0] * num_classes
+    for _, label in entries:
+        counts[label] += 1
+    return counts
