@@ -5,10 +5,12 @@
 
 Prints one table: examples/s (an example = one 227x227 RGB frame + one 20-channel flow stack)
 for the forward pass (inference, no dropout) and for a full SGD-momentum train step (forward,
-backward, update), with JAX's compile times separately; when torch is importable, the same
-architecture in PyTorch (Caffe layout: LRN, grouped conv2/4/5, ceil pooling) side by side, and
-the ratio JAX / PyTorch (above 1 = JAX faster). Timings are medians over ``--iters`` runs after
-one warm-up.
+backward, update) for each JAX variant (compute dtype / convolution implementation, see
+``introspect_jax.models.alexnet``), with JAX's compile times separately; when torch is
+importable, the same architecture in PyTorch (Caffe layout: LRN, grouped conv2/4/5, ceil
+pooling) in float32 and under bfloat16 autocast, and the ratio of the best JAX variant to
+PyTorch float32 (above 1 = JAX faster). Timings are medians over ``--iters`` runs after one
+warm-up. XLA flags are taken from the environment (``XLA_FLAGS``).
 """
 
 from __future__ import annotations
@@ -128,7 +130,7 @@ def _torch_two_stack(cfg, torch):
     return TwoStack()
 
 
-def bench_torch(cfg, batch: int, iters: int) -> dict | None:
+def bench_torch(cfg, batch: int, iters: int, *, bf16: bool = False) -> dict | None:
     try:
         import torch
     except ImportError:
@@ -143,16 +145,18 @@ def bench_torch(cfg, batch: int, iters: int) -> dict | None:
         net(frame[:1], flow[:1])  # materialise the lazy fc6
     opt = torch.optim.SGD(net.parameters(), lr=1e-3, momentum=0.9, weight_decay=5e-4)
     loss_fn = torch.nn.CrossEntropyLoss()
+    autocast = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16)
 
     def fwd():
         net.eval()
-        with torch.no_grad():
+        with torch.no_grad(), autocast():
             net(frame, flow)
 
     def step():
         net.train()
         opt.zero_grad(set_to_none=True)
-        loss = loss_fn(net(frame, flow), label)
+        with autocast():
+            loss = loss_fn(net(frame, flow), label)
         loss.backward()
         opt.step()
 
@@ -169,18 +173,20 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--preset", default="paper", choices=["smoke", "demo", "paper"])
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[8, 32])
     p.add_argument("--iters", type=int, default=5)
-    p.add_argument("--group-impl", default="split", choices=["split", "xla"])
-    p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        default=["float32/split", "float32/matmul", "bfloat16/matmul"],
+        help="JAX variants as dtype/conv_impl (conv_impl: split, xla, matmul)",
+    )
     p.add_argument("--no-torch", action="store_true")
     args = p.parse_args(argv)
 
-    cfg = two_stack_preset(args.preset, num_classes=2)
-    stack = cfg.spatial.replace(group_impl=args.group_impl, dtype=args.dtype)
-    cfg = cfg.replace(spatial=stack, temporal=stack)
+    base = two_stack_preset(args.preset, num_classes=2)
     dev = jax.devices()[0]
     print(
-        f"# two-stack AlexNet ({args.preset}: {cfg.image_size}px, 2L={2 * cfg.flow_length}, "
-        f"d={cfg.feature_dim}), group_impl={args.group_impl}, dtype={args.dtype}"
+        f"# two-stack AlexNet ({args.preset}: {base.image_size}px, 2L={2 * base.flow_length}, "
+        f"d={base.feature_dim}); examples/s, median of {args.iters} after a warm-up"
     )
     print(
         f"# device: {dev.platform} {dev.device_kind}, {os.cpu_count()} CPUs, "
@@ -189,20 +195,35 @@ def main(argv: list[str] | None = None) -> None:
     )
     rows = []
     for b in args.batch_sizes:
-        j = bench_jax(cfg, b, args.iters)
-        t = None if args.no_torch else bench_torch(cfg, b, args.iters)
-        rows.append((b, j, t))
+        jax_res = {}
+        for v in args.variants:
+            dtype, impl = v.split("/")
+            stack = base.spatial.replace(conv_impl=impl, dtype=dtype)
+            jax_res[v] = bench_jax(base.replace(spatial=stack, temporal=stack), b, args.iters)
+        t32 = None if args.no_torch else bench_torch(base, b, args.iters)
+        t16 = None if args.no_torch else bench_torch(base, b, args.iters, bf16=True)
+        rows.append((b, jax_res, t32, t16))
     if rows and rows[0][2]:
-        print(f"# torch {rows[0][2]['version']}, {rows[0][2]['threads']} threads")
+        print(
+            f"# torch {rows[0][2]['version']}, {rows[0][2]['threads']} threads; "
+            "bf16 = torch.autocast('cpu', bfloat16)"
+        )
     print()
-    print("| batch | pass | JAX ex/s | PyTorch ex/s | JAX / PyTorch | JAX compile s |")
-    print("|---:|---|---:|---:|---:|---:|")
-    for b, j, t in rows:
-        for kind, comp in (("forward", "fwd_compile"), ("train step", "train_compile")):
-            key = "fwd" if kind == "forward" else "train"
-            tv = f"{t[key]:.2f}" if t else "n/a"
-            ratio = f"{j[key] / t[key]:.2f}" if t else "n/a"
-            print(f"| {b} | {kind} | {j[key]:.2f} | {tv} | {ratio} | {j[comp]:.1f} |")
+    head = " | ".join(f"JAX {v}" for v in args.variants)
+    print(f"| batch | pass | {head} | PyTorch fp32 | PyTorch bf16 | best JAX / PyTorch fp32 |")
+    print("|---:|---|" + "---:|" * (len(args.variants) + 3))
+    for b, jr, t32, t16 in rows:
+        for kind, key, comp in (
+            ("forward", "fwd", "fwd_compile"),
+            ("train step", "train", "train_compile"),
+        ):
+            cells = " | ".join(f"{jr[v][key]:.2f} ({jr[v][comp]:.0f} s)" for v in args.variants)
+            best = max(jr[v][key] for v in args.variants)
+            f32 = f"{t32[key]:.2f}" if t32 else "n/a"
+            f16 = f"{t16[key]:.2f}" if t16 else "n/a"
+            ratio = f"{best / t32[key]:.2f}" if t32 else "n/a"
+            print(f"| {b} | {kind} | {cells} | {f32} | {f16} | {ratio} |")
+    print("\n(in parentheses: JAX compile time of that function)")
 
 
 if __name__ == "__main__":

@@ -205,3 +205,34 @@ def test_stack_matches_pytorch_reference(layout):
     ours, _ = stack.apply({"params": params}, jnp.asarray(x))
     np.testing.assert_allclose(np.asarray(ours), h.numpy(), rtol=2e-4, atol=2e-5)
 
+
+
+@pytest.mark.parametrize(
+    "cin,cout,k,stride,pad,size,groups",
+    [(3, 8, 11, 4, 0, 67, 1), (4, 8, 11, 4, 2, 70, 1), (8, 6, 5, 1, 2, 13, 2), (6, 4, 3, 1, 1, 9, 1)],
+)
+def test_matmul_convolution_equals_xla(cin, cout, k, stride, pad, size, groups):
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
+    a = A.GroupedConv(cout, k, stride, pad, groups=groups, impl="matmul")
+    b = A.GroupedConv(cout, k, stride, pad, groups=groups, impl="xla")
+    v = a.init(jax.random.PRNGKey(1), x)
+    ya, yb = a.apply(v, x), jax.jit(b.apply)(v, x)
+    assert ya.shape == yb.shape
+    np.testing.assert_allclose(ya, yb, rtol=1e-4, atol=1e-4)
+    ga = jax.grad(lambda v, x: jnp.sum(a.apply(v, x) ** 2), argnums=(0, 1))(v, x)
+    gb = jax.grad(lambda v, x: jnp.sum(b.apply(v, x) ** 2), argnums=(0, 1))(v, x)
+    np.testing.assert_allclose(ga[0]["params"]["kernel"], gb[0]["params"]["kernel"],
+                               rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(ga[1], gb[1], rtol=1e-3, atol=1e-3)
+
+
+def test_bfloat16_stack_close_to_float32():
+    cfg = A.StackConfig(width=0.25, fc_dim=32)
+    x = jax.random.uniform(jax.random.PRNGKey(0), (2, 67, 67, 3))
+    f32 = A.AlexNetStack(cfg)
+    params = f32.init(jax.random.PRNGKey(1), x)
+    ref, _ = f32.apply(params, x)
+    for impl in ("split", "matmul"):
+        out, _ = A.AlexNetStack(cfg.replace(dtype="bfloat16", conv_impl=impl)).apply(params, x)
+        assert out.dtype == jnp.float32
+        np.testing.assert_allclose(out, ref, rtol=0.05, atol=0.05 * float(jnp.abs(ref).max()))

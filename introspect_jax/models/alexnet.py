@@ -15,8 +15,10 @@ Two layouts of the stack are supported so that either family of ImageNet weights
 
 Grouped convolutions keep the Caffe parameter shape ``(kh, kw, cin / groups, cout)`` so that
 weights load unchanged, but by default run as one convolution per group followed by a concat
-(``group_impl="split"``): XLA's CPU grouped convolution is several times slower than that, and
-both give the same result (tested). ``group_impl="xla"`` uses ``feature_group_count``.
+(``conv_impl="split"``): XLA's CPU grouped convolution is several times slower than that, and
+both give the same result (tested). ``conv_impl="xla"`` uses ``feature_group_count``;
+``conv_impl="matmul"`` computes every convolution as a sum of per-tap matrix products
+(:func:`conv_as_matmuls`), which XLA:CPU runs on its GEMM path (AMX for bfloat16).
 
 LRN is Caffe's ACROSS_CHANNELS normalisation ``x / (k + alpha / n * sum_window x^2) ^ beta``
 with n = 5, alpha = 1e-4, beta = 0.75, k = 1; the windowed sum over channels is one matmul with a
@@ -96,7 +98,7 @@ class StackConfig(Config):
     width: float = 1.0  # multiplier on every conv's channel count (tests use ~1/8)
     fc_dim: int = 4096  # width of fc6 and fc7
     dropout: float = 0.5  # dropout rate on fc6 and fc7 while training
-    group_impl: str = "split"  # grouped convs: "split" (one conv per group) or "xla"
+    conv_impl: str = "split"  # convolutions: "split" (one XLA conv per group), "xla", "matmul"
     dtype: str = "float32"  # compute dtype of convs and matmuls ("float32" or "bfloat16")
 
 
@@ -186,11 +188,54 @@ def adaptive_avg_pool(x: jax.Array, out_hw: tuple[int, int]) -> jax.Array:
     return jnp.einsum("ih,jw,nhwc->nijc", ph, pw, x, precision=jax.lax.Precision.HIGHEST)
 
 
+def conv_as_matmuls(x: jax.Array, kernel: jax.Array, stride: int, padding: int) -> jax.Array:
+    """A 2-D convolution (NHWC, HWIO, symmetric padding) computed as a sum of matrix products.
+
+    A stride-``s`` convolution first becomes a stride-1 one on a space-to-depth input
+    (``a = s p + q`` splits each tap), then ``y = sum_taps x[tap window] @ K[tap]``, one matrix
+    product per tap, accumulated in float32. Same function as ``lax.conv_general_dilated``; its
+    point is that XLA:CPU runs matrix products (and their transposes, in the gradient) on the
+    fast GEMM path (AMX tiles for bfloat16 on recent Xeons), which its convolution does not.
+
+    Args:
+      x: (N, H, W, C); kernel: (kh, kw, C, O); same dtype.
+    Returns:
+      (N, OH, OW, O) float32.
+    """
+    n, h, w, c = x.shape
+    kh, kw, _, o = kernel.shape
+    s = stride
+    x = jnp.pad(x, ((0, 0), (padding, padding), (padding, padding), (0, 0)))
+    hp, wp = h + 2 * padding, w + 2 * padding
+    oh, ow = (hp - kh) // s + 1, (wp - kw) // s + 1
+    if s > 1:
+        th, tw = -(-kh // s), -(-kw // s)
+        nh, nw = (oh - 1 + th) * s, (ow - 1 + tw) * s
+        x = jnp.pad(x, ((0, 0), (0, max(0, nh - hp)), (0, max(0, nw - wp)), (0, 0)))[:, :nh, :nw]
+        x = x.reshape(n, nh // s, s, nw // s, s, c).transpose(0, 1, 3, 2, 4, 5)
+        x = x.reshape(n, nh // s, nw // s, s * s * c)
+        kernel = jnp.pad(kernel, ((0, th * s - kh), (0, tw * s - kw), (0, 0), (0, 0)))
+        kernel = kernel.reshape(th, s, tw, s, c, o).transpose(0, 2, 1, 3, 4, 5)
+        kernel = kernel.reshape(th, tw, s * s * c, o)
+        kh, kw, c = th, tw, s * s * c
+    y = None
+    for a in range(kh):
+        for b in range(kw):
+            xt = x[:, a : a + oh, b : b + ow, :].reshape(n * oh * ow, c)
+            t = jax.lax.dot_general(
+                xt, kernel[a, b], (((1,), (0,)), ((), ())), preferred_element_type=jnp.float32
+            )
+            y = t if y is None else y + t
+    return y.reshape(n, oh, ow, o)
+
+
 class GroupedConv(nn.Module):
     """A convolution with Caffe's parameter layout ``kernel: (kh, kw, cin // groups, cout)``.
 
     ``impl="split"`` runs one convolution per group and concatenates (fast on XLA:CPU);
-    ``impl="xla"`` uses ``feature_group_count``. Both compute the same function (tested).
+    ``impl="xla"`` uses ``feature_group_count``; ``impl="matmul"`` runs each group as
+    :func:`conv_as_matmuls` (fastest on CPUs with bfloat16 matrix units). All compute the same
+    function (tested).
     """
 
     features: int
@@ -225,16 +270,22 @@ class GroupedConv(nn.Module):
             padding=[(self.padding, self.padding)] * 2,
             dimension_numbers=("NHWC", "HWIO", "NHWC"),
         )
+        if self.impl == "matmul":
+            one = lambda xi, ki: conv_as_matmuls(xi, ki, self.stride, self.padding).astype(
+                self.dtype
+            )
+        elif self.impl in ("split", "xla"):
+            one = conv
+        else:
+            raise ValueError(f"unknown conv impl {self.impl!r}; use 'split', 'xla' or 'matmul'")
         if g == 1:
-            y = conv(x, kernel)
+            y = one(x, kernel)
         elif self.impl == "xla":
             y = conv(x, kernel, feature_group_count=g)
-        elif self.impl == "split":
+        else:
             xs = jnp.split(x, g, axis=-1)
             ks = jnp.split(kernel, g, axis=-1)
-            y = jnp.concatenate([conv(xi, ki) for xi, ki in zip(xs, ks, strict=True)], axis=-1)
-        else:
-            raise ValueError(f"unknown group_impl {self.impl!r}; use 'split' or 'xla'")
+            y = jnp.concatenate([one(xi, ki) for xi, ki in zip(xs, ks, strict=True)], axis=-1)
         return y + bias.astype(self.dtype).reshape(1, 1, 1, -1)
 
 
@@ -265,7 +316,7 @@ class AlexNetStack(nn.Module):
                 spec.stride,
                 spec.padding,
                 spec.groups,
-                impl=cfg.group_impl,
+                impl=cfg.conv_impl,
                 dtype=dtype,
                 name=spec.name,
             )(x)
