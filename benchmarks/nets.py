@@ -176,8 +176,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--variants",
         nargs="+",
-        default=["float32/split", "float32/matmul", "bfloat16/matmul"],
-        help="JAX variants as dtype/conv_impl (conv_impl: split, xla, matmul)",
+        default=["float32/auto", "float32/split", "float32/matmul"],
+        help="JAX variants as dtype/conv_impl (conv_impl: auto, hybrid, split, xla, matmul)",
     )
     p.add_argument("--no-torch", action="store_true")
     args = p.parse_args(argv)

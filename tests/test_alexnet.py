@@ -206,10 +206,14 @@ def test_stack_matches_pytorch_reference(layout):
     np.testing.assert_allclose(np.asarray(ours), h.numpy(), rtol=2e-4, atol=2e-5)
 
 
-
 @pytest.mark.parametrize(
     "cin,cout,k,stride,pad,size,groups",
-    [(3, 8, 11, 4, 0, 67, 1), (4, 8, 11, 4, 2, 70, 1), (8, 6, 5, 1, 2, 13, 2), (6, 4, 3, 1, 1, 9, 1)],
+    [
+        (3, 8, 11, 4, 0, 67, 1),
+        (4, 8, 11, 4, 2, 70, 1),
+        (8, 6, 5, 1, 2, 13, 2),
+        (6, 4, 3, 1, 1, 9, 1),
+    ],
 )
 def test_matmul_convolution_equals_xla(cin, cout, k, stride, pad, size, groups):
     x = jax.random.normal(jax.random.PRNGKey(0), (2, size, size, cin))
@@ -221,8 +225,9 @@ def test_matmul_convolution_equals_xla(cin, cout, k, stride, pad, size, groups):
     np.testing.assert_allclose(ya, yb, rtol=1e-4, atol=1e-4)
     ga = jax.grad(lambda v, x: jnp.sum(a.apply(v, x) ** 2), argnums=(0, 1))(v, x)
     gb = jax.grad(lambda v, x: jnp.sum(b.apply(v, x) ** 2), argnums=(0, 1))(v, x)
-    np.testing.assert_allclose(ga[0]["params"]["kernel"], gb[0]["params"]["kernel"],
-                               rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(
+        ga[0]["params"]["kernel"], gb[0]["params"]["kernel"], rtol=1e-3, atol=1e-3
+    )
     np.testing.assert_allclose(ga[1], gb[1], rtol=1e-3, atol=1e-3)
 
 

@@ -41,7 +41,16 @@ def test_train_two_stack_script(tmp_path, capsys):
 def test_train_two_stack_script_names_a_missing_weight_file(tmp_path):
     mod = _load("train_two_stack")
     with pytest.raises(FileNotFoundError, match="weight file not found: .*nope.npy"):
-        mod.main(["--preset", "smoke", "--workdir", str(tmp_path), "--no-progress",
-                  "--spatial-weights", str(tmp_path / "nope.npy")])
+        mod.main(
+            [
+                "--preset",
+                "smoke",
+                "--workdir",
+                str(tmp_path),
+                "--no-progress",
+                "--spatial-weights",
+                str(tmp_path / "nope.npy"),
+            ]
+        )
     with pytest.raises(SystemExit, match="--config: no such file"):
         mod.main(["--config", str(tmp_path / "missing.json")])

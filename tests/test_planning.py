@@ -185,7 +185,7 @@ def test_closed_loop_forest_flight_100m_without_collision():
     K = world.intrinsics(size, rcfg.hfov_deg)
 
     def depth_fn(T):
-        return world.render(forest, fcfg, T, K, size, cfg=rcfg, batch=1)["depth"]
+        return world.render_poses(forest, fcfg, T, K, size, cfg=rcfg, batch=1)["depth"]
 
     tb, ta = forest.trunk_base.astype(np.float64), forest.trunk_axis.astype(np.float64)
     th = forest.trunk_height.astype(np.float64)

@@ -120,7 +120,9 @@ def test_resume_gives_same_parameters_as_uninterrupted(tmp_path):
     _run(tmp_path / "part", 4)
     resumed = _run(tmp_path / "part", 7)
     assert int(resumed.step) == 7
-    for a, b in zip(jax.tree_util.tree_leaves(full), jax.tree_util.tree_leaves(resumed), strict=True):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(full), jax.tree_util.tree_leaves(resumed), strict=True
+    ):
         np.testing.assert_array_equal(a, b)
 
 
@@ -130,7 +132,9 @@ def test_interrupt_saves_then_resumes_exactly(tmp_path):
         _run(tmp_path / "int", 6, interrupt_at=3, ckpt_every=100)
     assert Checkpointer(tmp_path / "int").latest_step() == 3  # work was saved
     resumed = _run(tmp_path / "int", 6, ckpt_every=100)
-    for a, b in zip(jax.tree_util.tree_leaves(full), jax.tree_util.tree_leaves(resumed), strict=True):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(full), jax.tree_util.tree_leaves(resumed), strict=True
+    ):
         np.testing.assert_array_equal(a, b)
 
 
@@ -147,7 +151,9 @@ def test_nan_loss_stops_with_last_good_checkpoint_intact(tmp_path):
     abstract = jax.eval_shape(lambda: TrainState.create(init_fn(jax.random.PRNGKey(0)), opt))
     restored = ck.restore(abstract)
     ck.close()
-    for a, b in zip(jax.tree_util.tree_leaves(clean), jax.tree_util.tree_leaves(restored), strict=True):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(clean), jax.tree_util.tree_leaves(restored), strict=True
+    ):
         assert np.all(np.isfinite(b))
         np.testing.assert_array_equal(a, b)
 

@@ -14,11 +14,13 @@ Two layouts of the stack are supported so that either family of ImageNet weights
   no LRN, no groups, floor pooling, an adaptive average pool to 6x6, dropout before fc6 and fc7.
 
 Grouped convolutions keep the Caffe parameter shape ``(kh, kw, cin / groups, cout)`` so that
-weights load unchanged, but by default run as one convolution per group followed by a concat
-(``conv_impl="split"``): XLA's CPU grouped convolution is several times slower than that, and
-both give the same result (tested). ``conv_impl="xla"`` uses ``feature_group_count``;
-``conv_impl="matmul"`` computes every convolution as a sum of per-tap matrix products
-(:func:`conv_as_matmuls`), which XLA:CPU runs on its GEMM path (AMX for bfloat16).
+weights load unchanged. How a convolution is computed is chosen by ``conv_impl`` (all give the
+same function, tested): ``split`` runs one XLA convolution per group and concatenates (XLA's CPU
+grouped convolution is several times slower); ``xla`` uses ``feature_group_count``; ``matmul``
+computes it as a sum of per-tap matrix products (:func:`conv_as_matmuls`), whose gradient XLA:CPU
+runs on its GEMM path; ``hybrid`` uses ``matmul`` for the strided conv1 (whose kernel gradient
+is XLA:CPU's slowest operation in this network) and ``split`` elsewhere; ``auto`` (the default)
+is ``hybrid`` on CPU and ``xla`` on GPU/TPU (measured by ``benchmarks/nets.py``).
 
 LRN is Caffe's ACROSS_CHANNELS normalisation ``x / (k + alpha / n * sum_window x^2) ^ beta``
 with n = 5, alpha = 1e-4, beta = 0.75, k = 1; the windowed sum over channels is one matmul with a
@@ -98,7 +100,7 @@ class StackConfig(Config):
     width: float = 1.0  # multiplier on every conv's channel count (tests use ~1/8)
     fc_dim: int = 4096  # width of fc6 and fc7
     dropout: float = 0.5  # dropout rate on fc6 and fc7 while training
-    conv_impl: str = "split"  # convolutions: "split" (one XLA conv per group), "xla", "matmul"
+    conv_impl: str = "auto"  # "auto", "hybrid", "split", "xla" or "matmul" (see GroupedConv)
     dtype: str = "float32"  # compute dtype of convs and matmuls ("float32" or "bfloat16")
 
 
@@ -229,13 +231,32 @@ def conv_as_matmuls(x: jax.Array, kernel: jax.Array, stride: int, padding: int) 
     return y.reshape(n, oh, ow, o)
 
 
+CONV_IMPLS = ("auto", "hybrid", "split", "xla", "matmul")
+
+
+def resolve_conv_impl(impl: str, stride: int) -> str:
+    """The implementation one convolution uses: ``split``, ``xla`` or ``matmul``.
+
+    ``hybrid``: strided convolutions (conv1) as GEMMs, the others as XLA convolutions with the
+    groups split (fastest on XLA:CPU, measured by ``benchmarks/nets.py``); ``auto``: ``hybrid``
+    on CPU, ``xla`` elsewhere (cuDNN's grouped convolutions are fast).
+    """
+    if impl not in CONV_IMPLS:
+        raise ValueError(f"unknown conv impl {impl!r}; choose one of {CONV_IMPLS}")
+    if impl == "auto":
+        impl = "hybrid" if jax.default_backend() == "cpu" else "xla"
+    if impl == "hybrid":
+        impl = "matmul" if stride > 1 else "split"
+    return impl
+
+
 class GroupedConv(nn.Module):
     """A convolution with Caffe's parameter layout ``kernel: (kh, kw, cin // groups, cout)``.
 
     ``impl="split"`` runs one convolution per group and concatenates (fast on XLA:CPU);
     ``impl="xla"`` uses ``feature_group_count``; ``impl="matmul"`` runs each group as
-    :func:`conv_as_matmuls` (fastest on CPUs with bfloat16 matrix units). All compute the same
-    function (tested).
+    :func:`conv_as_matmuls`; ``hybrid`` and ``auto`` choose per layer
+    (:func:`resolve_conv_impl`). All compute the same function (tested).
     """
 
     features: int
@@ -243,7 +264,7 @@ class GroupedConv(nn.Module):
     stride: int = 1
     padding: int = 0
     groups: int = 1
-    impl: str = "split"
+    impl: str = "auto"
     dtype: Any = jnp.float32
 
     @nn.compact
@@ -270,17 +291,16 @@ class GroupedConv(nn.Module):
             padding=[(self.padding, self.padding)] * 2,
             dimension_numbers=("NHWC", "HWIO", "NHWC"),
         )
-        if self.impl == "matmul":
+        impl = resolve_conv_impl(self.impl, self.stride)
+        if impl == "matmul":
             one = lambda xi, ki: conv_as_matmuls(xi, ki, self.stride, self.padding).astype(
                 self.dtype
             )
-        elif self.impl in ("split", "xla"):
-            one = conv
         else:
-            raise ValueError(f"unknown conv impl {self.impl!r}; use 'split', 'xla' or 'matmul'")
+            one = conv
         if g == 1:
             y = one(x, kernel)
-        elif self.impl == "xla":
+        elif impl == "xla":
             y = conv(x, kernel, feature_group_count=g)
         else:
             xs = jnp.split(x, g, axis=-1)

@@ -1,0 +1,447 @@
+"""Optical flow benchmark: end-point error and time per pair at 320x240, ours against peers.
+
+Pairs with exact ground truth:
+  * warped texture: a natural grey image (scikit-image's ``astronaut`` / ``camera``, else a
+    procedural texture) sampled at ``x + u(x)`` for frame 0 and at ``x`` for frame 1, so
+    ``frame0(x) = frame1(x + u(x))`` holds exactly for a known field ``u``: a smooth field with
+    mean motion ~9 px, a rotation + zoom about the centre, and a ~20 px translation + smooth
+    field (needs the pyramid);
+  * forest: consecutive frames of ``introspect_jax.world.simulate_sequence`` (clean render, no
+    camera effects), ground truth from the rendered depth and the poses (sky: rotation only);
+    occluded pixels (depth test failed) are left out of the error.
+
+Methods: ours (``introspect_jax.flow.tvl1``, jitted, default config), OpenCV DIS (medium) and
+Farneback (base wheel), scikit-image ``optical_flow_tvl1`` (defaults), and OpenCV-contrib
+``DualTVL1`` at its defaults and with scaleStep 0.5 when ``cv2.optflow`` is importable here or
+from ``--contrib-path`` (a folder with the opencv-contrib ``cv2`` package, run in a
+subprocess so the project's own ``cv2`` stays untouched). Then ours batched (pairs/s at batch
+1, 8, 32, one ``vmap`` call per batch).
+
+EPE: mean over all pixels (out-of-view ones included: a method must fill them in) and, in
+brackets, over pixels whose target stays inside the image. Times: median of ``--repeats`` runs
+after a warm-up (compilation excluded), wall clock, this machine.
+
+  python benchmarks/flow.py                       # everything available
+  python benchmarks/flow.py --contrib-path /tmp/cvcontrib --image docs/images/flow_pairs.png
+  python benchmarks/flow.py --sweep               # TV-L1 settings, EPE vs time (defaults)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import jax
+import numpy as np
+
+from introspect_jax.flow.classic import dis_flow, farneback_flow
+from introspect_jax.flow.tv_l1 import TVL1Config, tvl1, tvl1_batch
+from introspect_jax.flow.viz import flow_to_rgb
+
+W, H = 320, 240
+
+
+# --------------------------------------------------------------------------------------------
+# Pairs
+
+
+def _texture(name: str, size: tuple[int, int]) -> np.ndarray:
+    try:
+        import skimage.data
+
+        img = getattr(skimage.data, name)()
+        if img.ndim == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+        img = img.astype(np.float32) / 255.0
+    except Exception:  # noqa: BLE001 - scikit-image is optional here
+        rng = np.random.default_rng(0)
+        img = np.zeros((64, 64), np.float32)
+        for cell, amp in ((16, 1.0), (4, 0.5)):
+            img += amp * cv2.resize(
+                rng.random((64 // cell + 2,) * 2).astype(np.float32),
+                (64, 64),
+                interpolation=cv2.INTER_CUBIC,
+            )
+        img = (img - img.min()) / (img.max() - img.min())
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+
+def warped_pairs() -> list[dict]:
+    """Texture pairs with exact flow: frame0(x) = frame1(x + u(x))."""
+    margin = 48
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
+    cx, cy = W / 2, H / 2
+    a, s = np.deg2rad(3.0), 1.04
+
+    fields = {
+        "smooth ~9px": (
+            "astronaut",
+            8.0 + 3.0 * np.sin(xs / 41.0) * np.cos(ys / 37.0),
+            2.5 + 3.0 * np.cos(xs / 53.0 + 0.5) - 1.5 * np.sin(ys / 29.0),
+        ),
+        "rotate+zoom": (
+            "camera",
+            s * (np.cos(a) * (xs - cx) - np.sin(a) * (ys - cy)) + cx - xs,
+            s * (np.sin(a) * (xs - cx) + np.cos(a) * (ys - cy)) + cy - ys,
+        ),
+        "large ~20px": (
+            "astronaut",
+            -19.0 + 2.5 * np.sin(xs / 31.0 + ys / 47.0),
+            6.0 + 2.0 * np.cos(ys / 23.0),
+        ),
+    }
+    pairs = []
+    for name, (tex, u, v) in fields.items():
+        u, v = u.astype(np.float32), v.astype(np.float32)
+        big = _texture(tex, (W + 2 * margin, H + 2 * margin))
+        f1 = cv2.remap(big, xs + margin, ys + margin, cv2.INTER_CUBIC)
+        f0 = cv2.remap(big, xs + margin + u, ys + margin + v, cv2.INTER_CUBIC)
+        inside = (xs + u >= 0) & (xs + u <= W - 1) & (ys + v >= 0) & (ys + v <= H - 1)
+        pairs.append(
+            dict(
+                name=name,
+                f0=np.clip(f0, 0, 1),
+                f1=np.clip(f1, 0, 1),
+                gt=np.stack([u, v], -1).astype(np.float32),
+                valid=np.ones_like(inside),
+                inside=inside,
+            )
+        )
+    # The smooth pair again with camera noise (sigma 2 grey levels) and 8-bit quantisation.
+    rng = np.random.default_rng(1)
+    noisy = dict(pairs[0], name="smooth+noise")
+    for k in ("f0", "f1"):
+        x = noisy[k] + rng.normal(0, 2 / 255, noisy[k].shape).astype(np.float32)
+        noisy[k] = np.round(np.clip(x, 0, 1) * 255).astype(np.float32) / 255
+    pairs.append(noisy)
+    return pairs
+
+
+def forest_pairs(num: int = 2, seed: int = 3) -> list[dict]:
+    """Rendered forest pairs with flow from depth and poses, or [] without the renderer."""
+    try:
+        from introspect_jax.world import EffectsConfig, simulate_sequence
+    except ImportError:
+        return []
+    seq = simulate_sequence(
+        seed=seed, num_frames=num + 1, image_size=(W, H), effects=EffectsConfig.off(), stereo=False
+    )
+    K = np.asarray(seq.K, np.float64)
+    Kinv = np.linalg.inv(K)
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ Kinv.T  # (H, W, 3), z = 1
+    pairs = []
+    for i in range(num):
+        d0, d1 = seq.depth(i).astype(np.float64), seq.depth(i + 1).astype(np.float64)
+        T = np.linalg.inv(seq.poses[i + 1]) @ seq.poses[i]  # T_c1_c0
+        R, t = T[:3, :3], T[:3, 3]
+        sky = d0 <= 0
+        p1 = np.where(sky[..., None], rays @ R.T, (rays * d0[..., None]) @ R.T + t)
+        z = p1[..., 2]
+        uv = (p1 @ K.T)[..., :2] / np.maximum(z, 1e-9)[..., None]
+        gt = (uv - np.stack([xs, ys], -1)).astype(np.float32)
+        inside = (
+            (z > 1e-6)
+            & (uv[..., 0] >= 0)
+            & (uv[..., 0] <= W - 1)
+            & (uv[..., 1] >= 0)
+            & (uv[..., 1] <= H - 1)
+        )
+        # Visible in frame 1: the depth there agrees with the transformed point (5 %).
+        d1_at = cv2.remap(
+            d1.astype(np.float32),
+            uv[..., 0].astype(np.float32),
+            uv[..., 1].astype(np.float32),
+            cv2.INTER_NEAREST,
+        )
+        visible = np.where(sky, d1_at <= 0, np.abs(d1_at - z) < 0.05 * np.maximum(z, 1e-6))
+        pairs.append(
+            dict(
+                name=f"forest {i}",
+                f0=seq.grey(i),
+                f1=seq.grey(i + 1),
+                gt=gt,
+                valid=visible | ~inside,
+                inside=inside & visible,
+            )
+        )
+    return pairs
+
+
+# --------------------------------------------------------------------------------------------
+# Methods
+
+
+def _timed(fn, f0, f1, repeats):
+    out = fn(f0, f1)  # warm-up (compilation for ours)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn(f0, f1)
+        times.append(time.perf_counter() - t)
+    return np.asarray(out, np.float32), float(np.median(times))
+
+
+def ours_fn(config: TVL1Config | None = None):
+    f = jax.jit(tvl1, static_argnames="config")
+    return lambda a, b: f(a, b, config=config).block_until_ready()
+
+
+def skimage_fn():
+    from skimage.registration import optical_flow_tvl1
+
+    def run(a, b):
+        v, u = optical_flow_tvl1(a, b)
+        return np.stack([u, v], -1)
+
+    return run
+
+
+_CONTRIB_WORKER = r"""
+import sys, time, json, numpy as np
+sys.path.insert(0, sys.argv[1])
+import cv2
+data = np.load(sys.argv[2]); repeats = int(sys.argv[4]); res = {}
+for tag, step in (("defaults", None), ("step0.5", 0.5)):
+    for k in range(int(data["n"])):
+        a = np.round(data[f"f0_{k}"] * 255).astype(np.uint8)
+        b = np.round(data[f"f1_{k}"] * 255).astype(np.uint8)
+        tv = cv2.optflow.DualTVL1OpticalFlow_create()
+        if step is not None:
+            tv.setScaleStep(step)
+        out = tv.calc(a, b, None); ts = []
+        for _ in range(repeats):
+            t = time.perf_counter(); out = tv.calc(a, b, None); ts.append(time.perf_counter() - t)
+        res[f"{tag}_{k}"] = out; res[f"{tag}_{k}_t"] = np.median(ts)
+res["version"] = cv2.__version__
+np.savez(sys.argv[3], **res)
+"""
+
+
+def contrib_results(pairs, contrib_path: str | None, repeats: int):
+    """{tag: [(flow, seconds) per pair]} for OpenCV-contrib DualTVL1, or {} if unavailable."""
+    path = contrib_path or os.environ.get("CV2_CONTRIB_PATH")
+    if not path:
+        if not hasattr(cv2, "optflow"):
+            return {}, None
+        path = str(Path(cv2.__file__).parents[1])
+    with tempfile.TemporaryDirectory() as d:
+        inp, out = Path(d) / "in.npz", Path(d) / "out.npz"
+        arrays = {"n": len(pairs)}
+        for k, p in enumerate(pairs):
+            arrays[f"f0_{k}"], arrays[f"f1_{k}"] = p["f0"], p["f1"]
+        np.savez(inp, **arrays)
+        r = subprocess.run(
+            [sys.executable, "-c", _CONTRIB_WORKER, path, str(inp), str(out), str(repeats)],
+            capture_output=True,
+            text=True,
+        )
+        if r.returncode != 0:
+            print(f"(opencv-contrib DualTVL1 skipped: {r.stderr.strip().splitlines()[-1:]})")
+            return {}, None
+        res = np.load(out)
+        version = str(res["version"])
+        return {
+            tag: [(res[f"{tag}_{k}"], float(res[f"{tag}_{k}_t"])) for k in range(len(pairs))]
+            for tag in ("defaults", "step0.5")
+        }, version
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def epe(flow, pair):
+    e = np.linalg.norm(np.asarray(flow) - pair["gt"], axis=-1)
+    return float(e[pair["valid"]].mean()), float(e[pair["inside"]].mean())
+
+
+def print_table(rows, pairs):
+    names = [p["name"] for p in pairs]
+    head = f"| method | {' | '.join(names)} | mean EPE | ms / pair |"
+    print(head)
+    print("|" + "---|" * (len(names) + 3))
+    gt = [f"{np.linalg.norm(p['gt'], axis=-1)[p['valid']].mean():.2f}" for p in pairs]
+    print(f"| (mean ground-truth motion, px) | {' | '.join(gt)} | | |")
+    for label, results in rows:
+        cells = [
+            f"{epe(f, p)[0]:.3f} ({epe(f, p)[1]:.3f})"
+            for (f, _), p in zip(results, pairs, strict=False)
+        ]
+        mean_epe = np.mean([epe(f, p)[0] for (f, _), p in zip(results, pairs, strict=False)])
+        ms = 1000 * np.mean([t for _, t in results])
+        print(f"| {label} | {' | '.join(cells)} | {mean_epe:.3f} | {ms:.0f} |")
+
+
+def batched_throughput(config, sizes=(1, 8, 32), repeats=2):
+    f = jax.jit(tvl1_batch, static_argnames="config")
+    pair = warped_pairs()[0]
+    out = []
+    for b in sizes:
+        a0 = np.broadcast_to(pair["f0"], (b, H, W)).copy()
+        a1 = np.broadcast_to(pair["f1"], (b, H, W)).copy()
+        f(a0, a1, config=config).block_until_ready()
+        ts = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            f(a0, a1, config=config).block_until_ready()
+            ts.append(time.perf_counter() - t)
+        out.append((b, b / float(np.median(ts))))
+    return out
+
+
+def _parse_variant(text: str) -> dict:
+    out = {}
+    for item in text.split(","):
+        key, value = item.split("=")
+        out[key.strip()] = json.loads(value)
+    return out
+
+
+def sweep(pairs, repeats, extra=()):
+    base = TVL1Config()
+    if extra:
+        variants = {"defaults": base}
+        variants.update({v: base.replace(**_parse_variant(v)) for v in extra})
+        rows = [
+            (k, [_timed(ours_fn(c), p["f0"], p["f1"], repeats) for p in pairs])
+            for k, c in variants.items()
+        ]
+        print_table(rows, pairs)
+        return
+    variants = {
+        "defaults": base,
+        "iterations=10": base.replace(iterations=10),
+        "iterations=30": base.replace(iterations=30),
+        "warps=3": base.replace(warps=3),
+        "warps=7": base.replace(warps=7),
+        "epsilon=0 (fixed iterations)": base.replace(epsilon=0.0),
+        "lambda_=0.1": base.replace(lambda_=0.1),
+        "lambda_=0.25": base.replace(lambda_=0.25),
+        "no median": base.replace(median_filtering=False),
+        "scale_step=0.8 (OpenCV's)": base.replace(scale_step=0.8),
+        "OpenCV defaults (step 0.8, 300 it/warp)": base.replace(
+            scale_step=0.8, iterations=300, epsilon=0.01
+        ),
+    }
+    rows = []
+    for label, cfg in variants.items():
+        rows.append((label, [_timed(ours_fn(cfg), p["f0"], p["f1"], repeats) for p in pairs]))
+    print_table(rows, pairs)
+
+
+def save_image(pairs, rows, path):
+    """One row per pair: frame 0, ground truth, then each method's flow (same colour scale)."""
+    tiles = []
+    for k, p in enumerate(pairs):
+        if p["name"] in ("smooth+noise", "forest 1"):  # keep the PNG small
+            continue
+        top = float(np.linalg.norm(p["gt"], axis=-1).max())
+        frame = cv2.cvtColor((np.clip(p["f0"], 0, 1) * 255).astype(np.uint8), cv2.COLOR_GRAY2RGB)
+        row = [frame, flow_to_rgb(p["gt"], top)]
+        row += [flow_to_rgb(res[k][0], top) for _, res in rows]
+        tiles.append(
+            np.concatenate(
+                [cv2.resize(t, (W // 3, H // 3), interpolation=cv2.INTER_AREA) for t in row], axis=1
+            )
+        )
+    img = np.concatenate(tiles, axis=0)
+    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    labels = ["frame 0", "ground truth"] + [label for label, _ in rows]
+    print(f"wrote {path}: columns {labels}")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--no-forest", action="store_true", help="skip the rendered forest pairs")
+    p.add_argument(
+        "--contrib-path",
+        default=None,
+        help="folder holding opencv-contrib's cv2 (pip install --target DIR ...)",
+    )
+    p.add_argument("--no-batch", action="store_true", help="skip the batched throughput")
+    p.add_argument("--sweep", action="store_true", help="TV-L1 settings table instead")
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        help="with --sweep: only these settings, e.g. iterations=10,lambda_=0.25",
+    )
+    p.add_argument("--image", default=None, help="write a PNG of the flows")
+    p.add_argument("--json", default=None, help="write the figures as JSON")
+    args = p.parse_args(argv)
+
+    print(
+        f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPU cores, "
+        f"OpenCV {cv2.__version__}, {W}x{H}"
+    )
+    pairs = warped_pairs()
+    if not args.no_forest:
+        t = time.perf_counter()
+        fp = forest_pairs()
+        if fp:
+            print(f"(forest pairs rendered in {time.perf_counter() - t:.0f} s)")
+        pairs += fp
+    if args.sweep:
+        sweep(pairs, args.repeats, args.variant)
+        return
+
+    rows = [
+        ("ours TV-L1 (JAX)", [_timed(ours_fn(), q["f0"], q["f1"], args.repeats) for q in pairs])
+    ]
+    rows.append(
+        ("OpenCV DIS medium", [_timed(dis_flow, q["f0"], q["f1"], args.repeats) for q in pairs])
+    )
+    rows.append(
+        (
+            "OpenCV Farneback",
+            [_timed(farneback_flow, q["f0"], q["f1"], args.repeats) for q in pairs],
+        )
+    )
+    try:
+        rows.append(
+            (
+                "scikit-image TV-L1",
+                [_timed(skimage_fn(), q["f0"], q["f1"], args.repeats) for q in pairs],
+            )
+        )
+    except ImportError:
+        print("(scikit-image not installed: its column is skipped)")
+    contrib, version = contrib_results(pairs, args.contrib_path, args.repeats)
+    for tag, label in (("defaults", "defaults"), ("step0.5", "scaleStep 0.5")):
+        if tag in contrib:
+            rows.append((f"OpenCV-contrib {version} DualTVL1 {label}", contrib[tag]))
+    print("\nEPE px, all pixels (in brackets: pixels whose target is in view)")
+    print_table(rows, pairs)
+    if not args.no_batch:
+        print("\nours batched (vmap), pairs/s at 320x240")
+        print("| batch | pairs/s |")
+        print("|---|---|")
+        for b, rate in batched_throughput(TVL1Config()):
+            print(f"| {b} | {rate:.1f} |")
+    if args.image:
+        save_image(pairs, rows, args.image)
+    if args.json:
+        Path(args.json).write_text(
+            json.dumps(
+                {
+                    label: {
+                        q["name"]: dict(epe=epe(f, q)[0], epe_in_view=epe(f, q)[1], seconds=t)
+                        for (f, t), q in zip(res, pairs, strict=False)
+                    }
+                    for label, res in rows
+                },
+                indent=1,
+            )
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,345 @@
+"""Direct VO benchmark: our ``align`` / ``align_batch`` / ``run_vo`` against OpenCV 5's
+``cv2.Odometry`` (RGB, direct photometric), on the same pairs and sequences.
+
+Pairs (reference depth exact, as both methods need a source depth):
+  * forest: frames (0, k) of a clean ``introspect_jax.world.simulate_sequence`` flight at
+    320x240 for several gaps k (motion sizes grow with k);
+  * planes: rendered textured planes (``introspect_jax.vo.synthetic``), three motions.
+  OpenCV also gets the exact depth of the current frame (its RGB odometry masks the
+  destination by depth; without it it refuses); ours does not.
+  Errors: rotation (degrees) and translation (cm) of ``T_true^-1 T_est``; times: median of
+  ``--repeats`` runs after a warm-up (compilation excluded), wall clock, this machine.
+Batched: ``align_batch`` pairs/s at batch 1, 8, 64 (one vmapped call per batch).
+Sequences: ``run_vo`` (monocular, first-frame stereo or exact depth fixes the scale) on a clean
+forest flight and on the planes sequence: ATE after sim(3) alignment, median relative
+inverse-depth error of the semi-dense map against exact depth, fraction of pixels with an
+estimate, frames/s; beside it OpenCV RGB odometry chained frame to frame with exact depth for
+every frame (RGB-D, more information than monocular VO gets).
+
+  python benchmarks/vo.py                 # everything (a few minutes on 2 cores)
+  python benchmarks/vo.py --quick         # fewer pairs and frames
+  python benchmarks/vo.py --images docs/images   # also writes vo_*.png sample figures
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from introspect_jax.vo import VOConfig, align, align_batch, run_vo
+from introspect_jax.vo import synthetic as syn
+from introspect_jax.vo.metrics import ate, idepth_error, pose_error
+from introspect_jax.vo.opencv_baseline import make_odometry, opencv_align
+
+
+def _idepth(depth):
+    return np.where(depth > 0, 1.0 / np.maximum(depth, 1e-6), 0.0).astype(np.float32)
+
+
+def _time(fn, repeats):
+    fn()
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def forest_pairs(gaps, size, seed=0):
+    from introspect_jax.world import EffectsConfig, simulate_sequence
+    from introspect_jax.world.flight import FlightConfig
+
+    seq = simulate_sequence(
+        seed=seed,
+        num_frames=max(gaps) + 1,
+        image_size=size,
+        effects=EffectsConfig.off(),
+        flight=FlightConfig(events=()),
+        stereo=False,
+    )
+    pairs = []
+    for k in gaps:
+        T = np.linalg.inv(seq.poses[k]) @ seq.poses[0]
+        pairs.append(
+            dict(
+                name=f"forest gap {k}",
+                image_ref=seq.grey(0),
+                depth_ref=seq.depth(0),
+                image_cur=seq.grey(k),
+                depth_cur=seq.depth(k),
+                K=seq.K,
+                T_cur_ref=T,
+            )
+        )
+    return pairs
+
+
+def plane_pairs(size):
+    scene = syn.default_scene(0)
+    motions = {
+        "planes small": syn.se3_matrix([0.005, 0.01, -0.003], [0.02, -0.01, 0.04]),
+        "planes large t": syn.se3_matrix([0.01, 0.02, -0.01], [0.12, -0.05, 0.3]),
+        "planes large R": syn.se3_matrix([0.03, 0.14, 0.02], [0.03, 0.0, 0.05]),
+    }
+    out = []
+    for name, T in motions.items():
+        p = syn.make_pair(T, size=size, scene=scene)
+        p["name"] = name
+        out.append(p)
+    return out
+
+
+def bench_pairs(pairs, repeats):
+    rows = []
+    for p in pairs:
+        K = p["K"]
+        d = _idepth(p["depth_ref"])
+        args = [jnp.asarray(x) for x in (p["image_ref"], d, p["image_cur"])]
+        r = align(*args, K)
+        t_ours = _time(lambda a=args, k=K: jax.block_until_ready(align(*a, k)), repeats)
+        odo = make_odometry(K)
+        ok, Rt = opencv_align(odo, p["image_ref"], p["depth_ref"], p["image_cur"], p["depth_cur"])
+        t_cv = _time(
+            lambda o=odo, q=p: opencv_align(
+                o, q["image_ref"], q["depth_ref"], q["image_cur"], q["depth_cur"]
+            ),
+            repeats,
+        )
+        mrot, mtr = pose_error(np.eye(4), p["T_cur_ref"])
+        rows.append(
+            dict(
+                name=p["name"],
+                motion=f"{mrot:.1f} deg / {100 * mtr:.1f} cm",
+                ours=pose_error(np.asarray(r.T_cur_ref), p["T_cur_ref"]),
+                ours_ok=bool(r.converged),
+                t_ours=t_ours,
+                cv=pose_error(Rt, p["T_cur_ref"]),
+                cv_ok=ok,
+                t_cv=t_cv,
+            )
+        )
+    return rows
+
+
+def bench_batch(pair, batches, repeats):
+    out = {}
+    d = _idepth(pair["depth_ref"])
+    for b in batches:
+        refs = jnp.asarray(np.repeat(pair["image_ref"][None], b, 0))
+        ids = jnp.asarray(np.repeat(d[None], b, 0))
+        curs = jnp.asarray(np.repeat(pair["image_cur"][None], b, 0))
+        fn = lambda a=refs, i=ids, c=curs: jax.block_until_ready(align_batch(a, i, c, pair["K"]))
+        out[b] = b / _time(fn, max(1, repeats // 2))
+    return out
+
+
+def bench_sequence(seq, init, n_warm=3):
+    cfg = VOConfig(init=init, progress=False)
+    # Compile once on a short prefix of the same shapes, then time the whole run.
+    from introspect_jax.data.sequence import InMemorySequence
+
+    short = InMemorySequence(
+        name="warm",
+        K=seq.K,
+        image_size=seq.image_size,
+        fps=seq.fps,
+        timestamps=seq.timestamps[:n_warm],
+        poses=seq.poses[:n_warm],
+        frames=seq.frames[:n_warm],
+        depths=seq.depths[:n_warm],
+        stereo_depths=seq.stereo_depths[:n_warm],
+    )
+    run_vo(short, config=cfg)
+    t = time.perf_counter()
+    r = run_vo(seq, config=cfg)
+    dt = time.perf_counter() - t
+    n = len(seq)
+    depths = np.stack([seq.depth(i) for i in range(n)])
+    err, frac = idepth_error(r.idepth[1:], depths[1:])
+    # OpenCV RGB odometry, chained frame to frame, exact depth for every frame.
+    odo = make_odometry(seq.K)
+    T = [np.asarray(seq.poses[0], np.float64)]
+    t2 = time.perf_counter()
+    for i in range(1, n):
+        ok, Rt = opencv_align(odo, seq.grey(i - 1), seq.depth(i - 1), seq.grey(i), seq.depth(i))
+        T.append(T[-1] @ np.linalg.inv(Rt if ok else np.eye(4)))
+    dt2 = time.perf_counter() - t2
+    return dict(
+        ate=ate(r.T_w_c, seq.poses),
+        err=err,
+        frac=frac,
+        fps=(n - 1) / dt,
+        lost=int((~r.converged).sum()),
+        kf=int(r.keyframe.sum()),
+        cv_ate=ate(np.stack(T), seq.poses),
+        cv_fps=(n - 1) / dt2,
+        result=r,
+    )
+
+
+def write_images(folder: Path, seq, r, fail_seq=None, fail_r=None):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    folder.mkdir(parents=True, exist_ok=True)
+    i = len(seq) - 1
+    fig, ax = plt.subplots(1, 3, figsize=(10, 2.6))
+    ax[0].imshow(seq.grey(i), cmap="gray", vmin=0, vmax=1)
+    ax[0].set_title(f"frame {i}")
+    gt = _idepth(seq.depth(i))
+    vmax = np.percentile(gt[gt > 0], 98)
+    est = np.where(r.idepth[i] > 0, r.idepth[i], np.nan)
+    ax[1].imshow(est, cmap="viridis", vmin=0, vmax=vmax)
+    ax[1].set_title("semi-dense inverse depth (ours)")
+    ax[2].imshow(np.where(gt > 0, gt, np.nan), cmap="viridis", vmin=0, vmax=vmax)
+    ax[2].set_title("exact inverse depth")
+    for a in ax:
+        a.axis("off")
+    fig.tight_layout()
+    fig.savefig(folder / "vo_depth.png", dpi=80)
+    plt.close(fig)
+    if fail_r is not None:
+        segs = np.array(fail_seq.meta["segments"])
+        fig, ax = plt.subplots(figsize=(8, 2.6))
+        x = np.arange(len(segs))
+        ax.plot(x, fail_r.good_area, label="good pixels / area")
+        ax.plot(x, fail_r.good_ratio, label="good / (good + bad)")
+        for lab, col in (("fast_yaw", "tab:red"), ("overexposed", "tab:orange")):
+            m = segs == lab
+            if m.any():
+                ax.fill_between(x, 0, 1, where=m, color=col, alpha=0.2, label=lab)
+        ax.scatter(
+            x[~fail_r.converged],
+            np.zeros((~fail_r.converged).sum()),
+            marker="x",
+            color="k",
+            label="tracking lost",
+        )
+        ax.set_xlabel("frame")
+        ax.set_ylim(0, 1.05)
+        ax.legend(fontsize=7, loc="lower left")
+        ax.set_title("tracking quality on a forest flight with failure modes")
+        fig.tight_layout()
+        fig.savefig(folder / "vo_quality.png", dpi=80)
+        plt.close(fig)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--images", type=Path, default=None, help="folder for vo_*.png figures")
+    ap.add_argument("--part", choices=("all", "pairs", "sequences"), default="all")
+    args = ap.parse_args(argv)
+    size = (320, 240)
+    gaps = (1, 3) if args.quick else (1, 2, 4, 8)
+    print(
+        f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), pairs at {size[0]}x{size[1]}"
+    )
+    if args.part in ("all", "pairs"):
+        _pairs_part(args, size, gaps)
+    if args.part in ("all", "sequences"):
+        _sequences_part(args)
+
+
+def _pairs_part(args, size, gaps):
+    pairs = plane_pairs(size)
+    try:
+        pairs = forest_pairs(gaps, size) + pairs
+    except ImportError as e:  # the forest world is optional for this script
+        print(f"(no forest pairs: {e})")
+    rows = bench_pairs(pairs, args.repeats)
+    print(
+        "\n| pair | motion | ours rot (deg) | ours trans (cm) | ours ms | cv2 rot (deg) | cv2 trans (cm) | cv2 ms |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for w in rows:
+        flag = lambda ok: "" if ok else " (fail)"
+        print(
+            f"| {w['name']} | {w['motion']} | {w['ours'][0]:.3f} | {100 * w['ours'][1]:.2f}{flag(w['ours_ok'])} "
+            f"| {1000 * w['t_ours']:.1f} | {w['cv'][0]:.3f} | {100 * w['cv'][1]:.2f}{flag(w['cv_ok'])} | {1000 * w['t_cv']:.1f} |"
+        )
+    med = lambda k, j: np.median([w[k][j] for w in rows])
+    print(
+        f"| **median** | | {med('ours', 0):.3f} | {100 * med('ours', 1):.2f} | "
+        f"{1000 * np.median([w['t_ours'] for w in rows]):.1f} | {med('cv', 0):.3f} | {100 * med('cv', 1):.2f} | "
+        f"{1000 * np.median([w['t_cv'] for w in rows]):.1f} |"
+    )
+    tp = bench_batch(pairs[0], (1, 8) if args.quick else (1, 8, 64), args.repeats)
+    print("\n| align_batch batch | " + " | ".join(str(b) for b in tp) + " |")
+    print("|---|" + "---|" * len(tp))
+    print("| pairs/s | " + " | ".join(f"{v:.1f}" for v in tp.values()) + " |")
+
+
+def _sequences_part(args):
+    n = 30 if args.quick else 60
+    seqs = [("planes 160x120", syn.make_sequence(num_frames=n, size=(160, 120)), "exact")]
+    fail = None
+    try:
+        from introspect_jax.world import EffectsConfig, simulate_sequence
+        from introspect_jax.world.flight import FlightConfig
+
+        forest = simulate_sequence(
+            seed=0,
+            num_frames=n,
+            image_size=(160, 120),
+            effects=EffectsConfig.off(),
+            flight=FlightConfig(events=()),
+        )
+        seqs.insert(0, ("forest clean 160x120", forest, "stereo"))
+        fail_raw = simulate_sequence(
+            seed=1,
+            num_frames=90,
+            image_size=(160, 120),
+            flight=FlightConfig(events=("fast_yaw",), lead_in_s=1.5, cruise_s=(1.0, 1.5)),
+        )
+        # Over-exposure (gain 6, clipped) on frames 12-20 of the cruise lead-in.
+        fail = syn.OverexposedSequence(fail_raw, 12, 20, gain=6.0)
+    except ImportError as e:
+        print(f"(no forest sequences: {e})")
+    print(
+        "\n| sequence | frames | ours ATE sim3 (cm) | ours idepth rel err | ours pixels with estimate | "
+        "ours frames/s | lost | keyframes | cv2 RGB-D ATE sim3 (cm) | cv2 frames/s |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    results = {}
+    for name, seq, init in seqs:
+        s = bench_sequence(seq, init)
+        results[name] = (seq, s["result"])
+        print(
+            f"| {name} ({init} init) | {len(seq)} | {100 * s['ate']:.1f} | {s['err']:.3f} | {s['frac']:.2f} | "
+            f"{s['fps']:.1f} | {s['lost']} | {s['kf']} | {100 * s['cv_ate']:.1f} | {s['cv_fps']:.1f} |"
+        )
+    fail_r = None
+    if fail is not None:
+        fail_r = run_vo(fail, config=VOConfig(progress=False))
+        segs = np.array(fail.meta["segments"])
+        print(
+            "\n| forest flight (camera effects on, frames 12-19 over-exposed x6), segment | frames | mean good/area | mean good/(good+bad) | lost |"
+        )
+        print("|---|---|---|---|---|")
+        for lab in np.unique(segs):
+            m = segs == lab
+            m[0] = False
+            print(
+                f"| {lab} | {m.sum()} | {fail_r.good_area[m].mean():.3f} | {fail_r.good_ratio[m].mean():.3f} | "
+                f"{int((~fail_r.converged[m]).sum())} |"
+            )
+    if args.images is not None:
+        name = next(iter(results))
+        write_images(args.images, *results[name], fail, fail_r)
+        print(f"\nwrote figures to {args.images}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,293 @@
+"""Whole-sequence direct monocular VO: track every frame against a keyframe, refine the
+keyframe's semi-dense inverse depth, switch keyframes by distance and overlap (LSD-SLAM's
+tracking + mapping threads, run one after the other per frame).
+
+The per-frame work (alignment, keyframe decision, stereo update or propagation, depth of the
+current frame) is one pure function :func:`vo_step`, jitted once; :func:`run_vo` is a Python
+loop over it (with a tqdm bar) that keeps the keyframe's world pose in float64 on the host.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from introspect_jax.configs import Config
+from introspect_jax.data.sequence import Sequence
+from introspect_jax.vo import mapping as mp
+from introspect_jax.vo.tracking import AlignConfig, AlignResult, align
+
+_HI = jax.lax.Precision.HIGHEST
+
+
+@dataclasses.dataclass(frozen=True)
+class VOConfig(Config):
+    """Settings of :func:`run_vo`."""
+
+    align: AlignConfig = AlignConfig()
+    mapping: mp.MappingConfig = mp.MappingConfig()
+    # How the first keyframe's depth is initialised: "stereo" (sequence.stereo_depth(0), fixes
+    # the metric scale as in the paper), "exact" (sequence.depth(0)) or "random" (LSD-SLAM's
+    # monocular start; scale arbitrary).
+    init: str = "stereo"
+    # New keyframe when the scale-free distance |t| * mean inverse depth exceeds kf_distance or
+    # the overlap (fraction of keyframe pixels landing in the current frame) drops below
+    # kf_min_overlap.
+    kf_distance: float = 0.15
+    kf_min_overlap: float = 0.7
+    # When tracking is lost (not converged), keep the constant-velocity prediction instead of
+    # the aligned pose and skip the map update.
+    use_prediction_when_lost: bool = True
+    # When tracking is lost, restart the map at the current frame from its stereo depth (the
+    # prediction gives the pose); LSD-SLAM relocalises instead. Off: the map stays lost.
+    reinit_on_loss: bool = True
+    # Anchor the trajectory at the sequence's first ground-truth pose (else the identity).
+    anchor_first_pose: bool = True
+    seed: int = 0  # for "random" initialisation
+    progress: bool = True  # tqdm bar
+
+    def __post_init__(self):
+        if self.init not in ("stereo", "exact", "random"):
+            raise ValueError(
+                f"VOConfig.init must be 'stereo', 'exact' or 'random', got {self.init!r}"
+            )
+
+
+class VOResult(NamedTuple):
+    """Per-frame output of :func:`run_vo` (N frames, H x W images).
+
+    Attributes:
+      T_w_c: float64 (N, 4, 4) estimated camera poses (camera to world).
+      idepth: float32 (N, H, W) inverse depth in each frame, 1/m, 0 where unknown.
+      idepth_var: float32 (N, H, W) its variance, 1/m^2 (0 where unknown).
+      good_ratio, good_area, usage, cost: float32 (N,) tracking quality (see AlignResult);
+        frame 0 gets 1, 1, 1, 0.
+      converged: bool (N,) tracking-lost test passed.
+      keyframe: bool (N,) the frame became a keyframe (frame 0 is one).
+      reinit: bool (N,) the map was restarted from stereo depth after a tracking loss.
+    """
+
+    T_w_c: np.ndarray
+    idepth: np.ndarray
+    idepth_var: np.ndarray
+    good_ratio: np.ndarray
+    good_area: np.ndarray
+    usage: np.ndarray
+    cost: np.ndarray
+    converged: np.ndarray
+    keyframe: np.ndarray
+    reinit: np.ndarray
+
+
+class StepOut(NamedTuple):
+    dmap: mp.DepthMap  # the keyframe map after this frame (the new keyframe's if switched)
+    T_cur_kf: jax.Array  # (4, 4) pose of the old keyframe in the current frame
+    track: AlignResult
+    is_keyframe: jax.Array  # bool ()
+    idepth: jax.Array  # (H, W) in the current frame
+    idepth_var: jax.Array
+
+
+def vo_step(dmap: mp.DepthMap, image: jax.Array, T_init: jax.Array, K: jax.Array, cfg: VOConfig):
+    """One frame: track against the keyframe map, then update or replace the map.
+
+    Args:
+      dmap: the current keyframe's :class:`DepthMap`.
+      image: float32 (H, W) grey frame.
+      T_init: float32 (4, 4) predicted ``T_cur_kf``.
+      K: float32 (3, 3).
+      cfg: :class:`VOConfig` (static).
+
+    Returns:
+      :class:`StepOut`.
+    """
+    res = align(
+        dmap.image, dmap.idepth, image, K, idepth_var_ref=dmap.var, T_init=T_init, config=cfg.align
+    )
+    ok = res.converged
+    T = res.T_cur_ref
+    if cfg.use_prediction_when_lost:
+        T = jnp.where(ok, T, T_init)
+    mean_idepth = jnp.sum(dmap.idepth) / jnp.maximum(jnp.sum(dmap.valid), 1)
+    dist = jnp.linalg.norm(T[:3, 3]) * mean_idepth
+    want_kf = ok & ((dist > cfg.kf_distance) | (res.usage < cfg.kf_min_overlap))
+
+    def new_kf(_):
+        return mp.propagate(dmap, image, T, K, cfg.mapping)
+
+    def refine(_):
+        upd = mp.observe(dmap, image, T, K, cfg.mapping)
+        return jax.tree.map(lambda a, b: jnp.where(ok, a, b), upd, dmap)
+
+    new_map = jax.lax.cond(want_kf, new_kf, refine, None)
+    # Depth in the current frame: the new map itself, else the keyframe map projected.
+    cur = mp.project_map(new_map, T, K, config=cfg.mapping)
+    idepth = jnp.where(want_kf, new_map.idepth, cur.idepth)
+    var = jnp.where(want_kf, new_map.var, cur.var)
+    return StepOut(new_map, T, res, want_kf, idepth, var)
+
+
+_vo_step_jit = jax.jit(vo_step, static_argnames=("cfg",))
+
+
+def _orthonormal(T: np.ndarray) -> np.ndarray:
+    """Nearest rigid transform (SVD projection of the rotation block), float64."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        R = U @ np.diag([1.0, 1.0, -1.0]) @ Vt
+    out = np.eye(4)
+    out[:3, :3] = R
+    out[:3, 3] = T[:3, 3]
+    return out
+
+
+def _se3_inv(T: np.ndarray) -> np.ndarray:
+    R, t = T[:3, :3], T[:3, 3]
+    out = np.eye(4)
+    out[:3, :3] = R.T
+    out[:3, 3] = -R.T @ t
+    return out
+
+
+def run_vo(sequence: Sequence, *, config: VOConfig | None = None) -> VOResult:
+    """Runs the direct VO over a sequence.
+
+    Args:
+      sequence: any :class:`introspect_jax.data.sequence.Sequence`; its grey frames, ``K`` and
+        (for ``init="stereo"``/``"exact"``) the first frame's depth are used; the first
+        ground-truth pose anchors the trajectory when ``anchor_first_pose``.
+      config: :class:`VOConfig`.
+
+    Returns:
+      :class:`VOResult` with one entry per frame.
+    """
+    cfg = config or VOConfig()
+    n = len(sequence)
+    if n == 0:
+        raise ValueError(f"{getattr(sequence, 'name', 'sequence')}: has no frames")
+    K = np.asarray(sequence.K, np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"{sequence.name}: K must be a finite (3, 3) matrix, got {K!r}")
+    K32 = jnp.asarray(K, jnp.float32)
+    img0 = sequence.grey(0)
+    if cfg.init == "random":
+        dmap = mp.init_random(img0, jax.random.PRNGKey(cfg.seed), cfg.mapping)
+    else:
+        depth0 = sequence.stereo_depth(0) if cfg.init == "stereo" else sequence.depth(0)
+        if depth0 is None:
+            raise ValueError(f"{sequence.name}: VOConfig.init={cfg.init!r} needs frame 0's depth")
+        dmap = mp.init_from_depth(img0, depth0, cfg.mapping)
+    H, W = img0.shape
+    T_w_kf = np.eye(4)
+    if cfg.anchor_first_pose:
+        P0 = np.asarray(sequence.poses[0], np.float64)
+        if P0.shape == (4, 4) and np.all(np.isfinite(P0)):
+            T_w_kf = P0
+    poses = np.zeros((n, 4, 4))
+    poses[0] = T_w_kf
+    idepth = np.zeros((n, H, W), np.float32)
+    var = np.zeros((n, H, W), np.float32)
+    idepth[0], var[0] = np.asarray(dmap.idepth), np.asarray(dmap.var)
+    q = {k: np.zeros(n, np.float32) for k in ("good_ratio", "good_area", "usage", "cost")}
+    for k in ("good_ratio", "good_area", "usage"):
+        q[k][0] = 1.0
+    conv = np.ones(n, bool)
+    kf = np.zeros(n, bool)
+    kf[0] = True
+    reinit = np.zeros(n, bool)
+    V = np.eye(4)  # constant-velocity motion T_c(i)_c(i-1)
+    it = range(1, n)
+    if cfg.progress:
+        it = tqdm(it, desc=f"vo {getattr(sequence, 'name', '')}", leave=False)
+    for i in it:
+        img = sequence.grey(i)
+        if img.shape != (H, W):
+            raise ValueError(f"{sequence.name}: frame {i} has shape {img.shape}, expected {(H, W)}")
+        T_prev_kf = _se3_inv(poses[i - 1]) @ T_w_kf
+        T_init = (V @ T_prev_kf).astype(np.float32)
+        out = _vo_step_jit(dmap, jnp.asarray(img), jnp.asarray(T_init), K32, cfg)
+        T_cur_kf = _orthonormal(np.asarray(out.T_cur_kf, np.float64))
+        poses[i] = T_w_kf @ _se3_inv(T_cur_kf)
+        V = _orthonormal(_se3_inv(poses[i]) @ poses[i - 1])
+        if bool(out.is_keyframe):
+            T_w_kf = poses[i]
+            kf[i] = True
+        dmap = out.dmap
+        idepth[i], var[i] = np.asarray(out.idepth), np.asarray(out.idepth_var)
+        for k in q:
+            q[k][i] = float(getattr(out.track, k))
+        conv[i] = bool(out.track.converged)
+        if not conv[i] and cfg.reinit_on_loss and cfg.init != "random":
+            depth = sequence.stereo_depth(i) if cfg.init == "stereo" else sequence.depth(i)
+            if depth is not None:
+                dmap = mp.init_from_depth(img, depth, cfg.mapping)
+                T_w_kf = poses[i]
+                reinit[i] = kf[i] = True
+                idepth[i], var[i] = np.asarray(dmap.idepth), np.asarray(dmap.var)
+    return VOResult(
+        poses, idepth, var, q["good_ratio"], q["good_area"], q["usage"], q["cost"], conv, kf, reinit
+    )
+
+
+class LocalMap(NamedTuple):
+    """Point cloud of the semi-dense map in the current camera frame, fixed size H * W.
+
+    Attributes:
+      points_c: float32 (H * W, 3) points in the camera frame, metres (0 where not valid).
+      depth_var: float32 (H * W,) variance of the depth z, m^2 (``var_d / d^4``).
+      idepth_var: float32 (H * W,) inverse-depth variance, 1/m^2.
+      valid: bool (H * W,).
+    """
+
+    points_c: jax.Array
+    depth_var: jax.Array
+    idepth_var: jax.Array
+    valid: jax.Array
+
+    def compact(self) -> tuple[np.ndarray, np.ndarray]:
+        """Host-side ``(points (M, 3), depth_var (M,))`` of the valid points only."""
+        v = np.asarray(self.valid)
+        return np.asarray(self.points_c)[v], np.asarray(self.depth_var)[v]
+
+
+def local_map(idepth, idepth_var, K, *, max_depth: float = 50.0, max_rel_std: float = 0.5):
+    """The planner's local map: back-projected semi-dense inverse depth with variances.
+
+    Args:
+      idepth: float32 (H, W) inverse depth in the current frame, 1/m, 0 where unknown.
+      idepth_var: float32 (H, W), 1/m^2.
+      K: (3, 3) intrinsics.
+      max_depth: points farther than this (metres) are dropped.
+      max_rel_std: points with ``sigma_d / d`` above this are dropped (unreliable).
+
+    Returns:
+      :class:`LocalMap`.
+    """
+    from introspect_jax.geometry.camera import pixel_grid, unproject
+
+    idepth = jnp.asarray(idepth, jnp.float32)
+    idepth_var = jnp.asarray(idepth_var, jnp.float32)
+    K = jnp.asarray(K, jnp.float32)
+    if idepth.ndim != 2 or idepth_var.shape != idepth.shape:
+        raise ValueError(
+            f"idepth/idepth_var: expected two (H, W) arrays, got {idepth.shape}, {idepth_var.shape}"
+        )
+    H, W = idepth.shape
+    ok = jnp.isfinite(idepth) & (idepth > 1.0 / max_depth) & jnp.isfinite(idepth_var)
+    ok = ok & (jnp.sqrt(jnp.maximum(idepth_var, 0.0)) <= max_rel_std * idepth)
+    d = jnp.where(ok, idepth, 1.0)
+    p = unproject(K, pixel_grid(H, W), 1.0 / d)
+    p = jnp.where(ok[..., None], p, 0.0)
+    dvar = jnp.where(ok, idepth_var / d**4, 0.0)
+    return LocalMap(
+        p.reshape(-1, 3),
+        dvar.reshape(-1),
+        jnp.where(ok, idepth_var, 0.0).reshape(-1),
+        ok.reshape(-1),
+    )

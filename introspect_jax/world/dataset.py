@@ -1,0 +1,181 @@
+"""Writes a simulated forest dataset: N sequences in our format, split contiguously by sequence.
+
+Layout::
+
+    <out>/
+      dataset.json              the resolved settings and the list of sequences with their split
+      train.txt, val.txt        sequence folder names, one a line
+      seq_0000_summer/ ...      one folder per sequence (introspect_jax.data.formats layout)
+
+Sequence ``i`` uses preset ``presets[i % len(presets)]`` and seed ``seed * 100003 + i``; the first
+``N - n_val`` sequences are the training split and the last ``n_val`` the validation split (the
+paper splits by contiguous sequences, never by frames). Finished sequences (``meta.json``
+present, same seed, preset and frame count) are skipped, so a killed run resumes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+from tqdm import tqdm
+
+from introspect_jax.configs import Config
+from introspect_jax.data.formats import SequenceWriter, is_complete
+from introspect_jax.world.effects import EffectsConfig
+from introspect_jax.world.flight import FlightConfig
+from introspect_jax.world.forest import FOREST_PRESETS
+from introspect_jax.world.render import RenderConfig
+from introspect_jax.world.simulate import iter_simulation, per_frame_meta, plan_sequence
+from introspect_jax.world.stereo import StereoConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetConfig(Config):
+    """What :func:`write_dataset` writes (defaults: a small dataset, minutes on a 2-core CPU)."""
+
+    # Number of sequences.
+    num_sequences: int = 6
+    # Frames per sequence (at 20 fps: 80 frames = 4 s, 6 m of flight).
+    num_frames: int = 80
+    # (width, height) pixels.
+    image_size: tuple[int, int] = (320, 240)
+    # Forest presets, cycled over the sequences.
+    presets: tuple[str, ...] = ("summer", "winter", "high_density", "low_density")
+    # Fraction of sequences (the last ones) held out for validation; at least one if N > 1.
+    val_fraction: float = 1.0 / 3.0
+    # Base seed.
+    seed: int = 0
+    # Compute SGBM stereo depth.
+    stereo: bool = True
+    # Camera effects on (defaults) or off (clean renders).
+    effects: bool = True
+    # Frames rendered per device call.
+    batch: int = 8
+
+    def __post_init__(self):
+        if self.num_sequences < 1 or self.num_frames < 1:
+            raise ValueError("DatasetConfig: num_sequences and num_frames must be >= 1")
+        bad = [p for p in self.presets if p not in FOREST_PRESETS]
+        if bad or not self.presets:
+            raise ValueError(f"DatasetConfig.presets: unknown {bad}; choose from {FOREST_PRESETS}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError("DatasetConfig.val_fraction must be in [0, 1)")
+
+
+def split_sizes(n: int, val_fraction: float) -> tuple[int, int]:
+    """(train, val) counts of a contiguous split of n sequences."""
+    n_val = (
+        0 if n < 2 or val_fraction <= 0 else max(1, min(n - 1, math.ceil(n * val_fraction - 1e-9)))
+    )
+    return n - n_val, n_val
+
+
+def sequence_entries(cfg: DatasetConfig) -> list[dict]:
+    """Name, preset, seed and split of each sequence."""
+    n_train, _ = split_sizes(cfg.num_sequences, cfg.val_fraction)
+    out = []
+    for i in range(cfg.num_sequences):
+        preset = cfg.presets[i % len(cfg.presets)]
+        out.append(
+            {
+                "name": f"seq_{i:04d}_{preset}",
+                "preset": preset,
+                "seed": cfg.seed * 100003 + i,
+                "split": "train" if i < n_train else "val",
+            }
+        )
+    return out
+
+
+def _finished(root: Path, entry: dict, cfg: DatasetConfig) -> bool:
+    if not is_complete(root):
+        return False
+    try:
+        meta = json.loads((root / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return (
+        meta.get("seed") == entry["seed"]
+        and meta.get("preset") == entry["preset"]
+        and len(meta.get("segments", [])) == cfg.num_frames
+        and list(meta.get("image_size", [])) == list(cfg.image_size)
+    )
+
+
+def write_dataset(
+    out,
+    cfg: DatasetConfig | None = None,
+    *,
+    flight: FlightConfig | None = None,
+    render: RenderConfig | None = None,
+    progress: bool = True,
+) -> dict:
+    """Writes (or completes) the dataset in folder ``out``; returns the ``dataset.json`` dict.
+
+    Each sequence is streamed to disk chunk by chunk (memory stays small for long sequences);
+    ``meta.json`` is written last, so a sequence interrupted half-way is redone on the next run.
+    """
+    cfg = cfg or DatasetConfig()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    entries = sequence_entries(cfg)
+    effects = EffectsConfig() if cfg.effects else EffectsConfig.off()
+    stereo = StereoConfig() if cfg.stereo else None
+    total = cfg.num_sequences * cfg.num_frames
+    bar = tqdm(total=total, unit="frame", desc="forest dataset", disable=not progress)
+    skipped = 0
+    for e in entries:
+        root = out / e["name"]
+        if _finished(root, e, cfg):
+            bar.update(cfg.num_frames)
+            skipped += 1
+            continue
+        bar.set_postfix_str(e["name"])
+        plan = plan_sequence(
+            seed=e["seed"],
+            num_frames=cfg.num_frames,
+            image_size=cfg.image_size,
+            forest=e["preset"],
+            effects=effects,
+            flight=flight,
+            render=render,
+            stereo=stereo,
+        )
+        wr = SequenceWriter(
+            root,
+            K=plan.K,
+            image_size=plan.image_size,
+            baseline=plan.render_cfg.baseline_m,
+            fps=plan.flight_cfg.fps,
+        )
+        gains, bright, over, under = [], [], [], []
+        for chunk in iter_simulation(plan, batch=cfg.batch):
+            for k, i in enumerate(chunk["index"]):
+                wr.add(
+                    int(i),
+                    chunk["rgb"][k],
+                    depth=chunk["depth"][k],
+                    stereo_depth=chunk["stereo_depth"][k] if stereo else None,
+                    right=chunk["right"][k],
+                    surface=chunk["surface"][k],
+                )
+            gains += list(chunk["gain"])
+            bright += list(chunk["brightness"])
+            over += list(chunk["over"])
+            under += list(chunk["under"])
+            bar.update(len(chunk["index"]))
+        meta = plan.meta()
+        meta.update(per_frame_meta(plan, gains, bright, over, under))
+        meta.update(preset=e["preset"], split=e["split"], name=e["name"])
+        n = cfg.num_frames
+        wr.close([i / plan.flight_cfg.fps for i in range(n)], plan.flight.T_w_c, meta)
+    bar.close()
+    info = {"config": cfg.to_dict(), "sequences": entries, "skipped": skipped}
+    (out / "dataset.json").write_text(json.dumps(info, indent=2))
+    for split in ("train", "val"):
+        names = [e["name"] for e in entries if e["split"] == split]
+        (out / f"{split}.txt").write_text("".join(f"{n}\n" for n in names))
+    return info

@@ -1,0 +1,331 @@
+"""TV-L1: known flows recovered, finite on degenerate frames, eager == jit == vmap, parts vs refs."""
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.ndimage
+
+from introspect_jax.data.sequence import rgb_to_grey
+from introspect_jax.flow import tv_l1 as tvl1_mod
+from introspect_jax.flow.compute import _tvl1_batch_jit, compute_flow, tvl1_pairs
+from introspect_jax.flow.tv_l1 import (
+    TVL1Config,
+    median3x3,
+    pyramid_shapes,
+    to_grey,
+    tvl1,
+    tvl1_batch,
+)
+from introspect_jax.flow.warp import sample_clamped, warp_image
+
+H, W = 96, 128
+tvl1_jit = jax.jit(tvl1, static_argnames="config")
+SMALL = TVL1Config(nscales=2, warps=3, iterations=10)  # one small config: few compilations
+
+
+def texture(h, w, seed=0):
+    """Smooth multi-scale random texture in [0, 1], float32 (h, w)."""
+    rng = np.random.default_rng(seed)
+    t = np.zeros((h, w), np.float32)
+    for cell, amp in ((16, 1.0), (6, 0.5), (3, 0.25)):
+        base = rng.random((h // cell + 3, w // cell + 3)).astype(np.float32)
+        t += amp * cv2.resize(base, (w, h), interpolation=cv2.INTER_CUBIC)
+    return ((t - t.min()) / (t.max() - t.min())).astype(np.float32)
+
+
+def make_pair(flow_fn, h=H, w=W, margin=40, seed=0):
+    """frame0(x) = frame1(x + u(x)) exactly (both sampled from one larger texture).
+
+    Returns frame0, frame1 (h, w) float32, flow (h, w, 2) and a mask of pixels whose target
+    stays inside frame1.
+    """
+    big = texture(h + 2 * margin, w + 2 * margin, seed)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    u, v = flow_fn(xs, ys)
+    u = np.broadcast_to(u, xs.shape).astype(np.float32)
+    v = np.broadcast_to(v, xs.shape).astype(np.float32)
+    f1 = cv2.remap(big, xs + margin, ys + margin, cv2.INTER_CUBIC)
+    f0 = cv2.remap(big, xs + margin + u, ys + margin + v, cv2.INTER_CUBIC)
+    inside = (xs + u >= 1) & (xs + u <= w - 2) & (ys + v >= 1) & (ys + v <= h - 2)
+    return f0, f1, np.stack([u, v], -1), inside
+
+
+def epe(a, b, mask):
+    return float(np.linalg.norm(np.asarray(a) - b, axis=-1)[mask].mean())
+
+
+def test_translation_subpixel():
+    f0, f1, gt, inside = make_pair(lambda x, y: (3.3 + 0 * x, -2.6 + 0 * y))
+    flow = np.asarray(tvl1_jit(f0, f1))
+    assert flow.shape == (H, W, 2) and flow.dtype == np.float32
+    assert epe(flow, gt, inside) < 0.1
+    assert epe(flow, gt, np.ones_like(inside)) < 0.3  # out-of-view pixels filled by TV
+
+
+def test_rotation_subpixel():
+    a = np.deg2rad(4.0)
+    cx, cy = W / 2, H / 2
+
+    def rot(x, y):
+        dx, dy = x - cx, y - cy
+        return (np.cos(a) * dx - np.sin(a) * dy - dx, np.sin(a) * dx + np.cos(a) * dy - dy)
+
+    f0, f1, gt, inside = make_pair(rot, seed=1)
+    flow = np.asarray(tvl1_jit(f0, f1))
+    assert np.abs(gt).max() > 4.0
+    assert epe(flow, gt, inside) < 0.15
+
+
+@pytest.mark.parametrize("mean", [(21.0, 4.0), (-6.0, 23.0)])
+def test_large_smooth_field_through_the_pyramid(mean):
+    def field(x, y):
+        return (
+            mean[0] + 3.0 * np.sin(x / 23.0) * np.cos(y / 31.0),
+            mean[1] + 2.5 * np.cos(x / 19.0 + 1.0),
+        )
+
+    f0, f1, gt, inside = make_pair(field, h=192, w=256, seed=2)
+    assert np.linalg.norm(gt, axis=-1).max() > 20.0
+    flow = np.asarray(tvl1_jit(f0, f1))
+    assert inside.mean() > 0.5
+    assert epe(flow, gt, inside) < 0.3
+
+
+def test_rgb_and_uint8_inputs_match_grey():
+    rng = np.random.default_rng(5)
+    rgb = rng.random((6, 7, 3)).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(to_grey(rgb)), rgb_to_grey(rgb), atol=1e-6)
+    u8 = rng.integers(0, 256, (6, 7), dtype=np.uint8)
+    np.testing.assert_allclose(np.asarray(to_grey(u8)), u8 / 255.0, atol=1e-6)
+    f0, f1, _, _ = make_pair(lambda x, y: (1.5 + 0 * x, 0.5 + 0 * y), h=48, w=64)
+    grey = np.asarray(tvl1(f0, f1, config=SMALL))
+    rgb = np.asarray(
+        tvl1(np.repeat(f0[..., None], 3, -1), np.repeat(f1[..., None], 3, -1), config=SMALL)
+    )
+    np.testing.assert_allclose(rgb, grey, atol=1e-4)
+
+
+def test_eager_jit_vmap_identical():
+    cfg = SMALL
+    pairs = [
+        make_pair(lambda x, y, s=s: (1.0 + s + 0 * x, -0.7 * s + 0 * y), h=48, w=64, seed=s)
+        for s in range(3)
+    ]
+    f0 = np.stack([p[0] for p in pairs])
+    f1 = np.stack([p[1] for p in pairs])
+    eager = np.stack([np.asarray(tvl1(a, b, config=cfg)) for a, b in zip(f0, f1, strict=False)])
+    jitted = np.stack(
+        [np.asarray(tvl1_jit(a, b, config=cfg)) for a, b in zip(f0, f1, strict=False)]
+    )
+    # vmap (tvl1_batch under jit), in batches of 2 with the last one padded: one compilation.
+    fn = _tvl1_batch_jit()
+    before = fn._cache_size()
+    batched = tvl1_pairs(f0, f1, config=cfg, batch_size=2)
+    assert fn._cache_size() - before <= 1
+    np.testing.assert_allclose(jitted, eager, atol=1e-4)
+    np.testing.assert_allclose(batched, eager, atol=1e-4)
+    assert np.asarray(tvl1_batch(f0[:1], f1[:1], config=cfg)).shape == (1, 48, 64, 2)
+    assert np.abs(eager).max() > 0.5  # it actually moved
+
+
+@pytest.mark.parametrize(
+    "pair",
+    ["constant", "saturated", "black_vs_texture", "saturated_vs_texture"],
+)
+def test_finite_on_degenerate_frames(pair):
+    tex = texture(48, 64)
+    frames = {
+        "constant": (np.full((48, 64), 0.4, np.float32), np.full((48, 64), 0.4, np.float32)),
+        "saturated": (np.ones((48, 64), np.float32), np.ones((48, 64), np.float32)),
+        "black_vs_texture": (np.zeros((48, 64), np.float32), tex),
+        "saturated_vs_texture": (tex, np.ones((48, 64), np.float32)),
+    }[pair]
+    flow = np.asarray(tvl1_jit(*frames, config=SMALL))
+    assert np.all(np.isfinite(flow))
+    if pair in ("constant", "saturated"):
+        np.testing.assert_allclose(flow, 0.0, atol=1e-5)
+
+
+def test_errors_name_the_argument():
+    a = np.zeros((10, 12), np.float32)
+    with pytest.raises(ValueError, match="differ in shape"):
+        tvl1(a, np.zeros((10, 13), np.float32))
+    with pytest.raises(ValueError, match="frame1 holds NaN"):
+        tvl1(a, np.full((10, 12), np.nan, np.float32))
+    with pytest.raises(ValueError, match="frame0"):
+        tvl1(np.zeros((4, 10, 12)), a)
+    with pytest.raises(ValueError, match="scale_step"):
+        TVL1Config(scale_step=1.0)
+    with pytest.raises(ValueError, match="lambda_"):
+        TVL1Config(lambda_=0.0)
+
+
+def test_config_json_round_trip_and_pyramid():
+    cfg = TVL1Config(iterations=7, scale_step=0.6)
+    assert TVL1Config.from_json(cfg.to_json()) == cfg
+    assert pyramid_shapes(240, 320, TVL1Config()) == [
+        (240, 320),
+        (120, 160),
+        (60, 80),
+        (30, 40),
+        (15, 20),
+    ]
+    assert pyramid_shapes(240, 320, TVL1Config(min_size=16)) == [
+        (240, 320),
+        (120, 160),
+        (60, 80),
+        (30, 40),
+    ]
+    assert pyramid_shapes(100, 100, TVL1Config(scale_step=0.8, nscales=3)) == [
+        (100, 100),
+        (80, 80),
+        (64, 64),
+    ]
+
+
+# --- the parts against independent references -------------------------------------------------
+
+
+def test_median3x3_matches_scipy():
+    rng = np.random.default_rng(0)
+    u = rng.random((17, 23)).astype(np.float32)
+    u[3:6, 4:9] = 0.5  # ties
+    u = np.round(u * 8) / 8  # many ties
+    ref = scipy.ndimage.median_filter(u, size=3, mode="nearest")
+    np.testing.assert_array_equal(np.asarray(median3x3(u)), ref)
+    np.testing.assert_array_equal(np.asarray(jax.jit(median3x3)(u)), ref)
+    both = np.asarray(median3x3(np.stack([u, u[::-1]], -1)))  # (H, W, C): per channel
+    np.testing.assert_array_equal(both[..., 0], ref)
+    np.testing.assert_array_equal(
+        both[..., 1], scipy.ndimage.median_filter(u[::-1], size=3, mode="nearest")
+    )
+
+
+def test_divergence_is_minus_adjoint_of_forward_gradient():
+    rng = np.random.default_rng(1)
+    u = jnp.asarray(rng.standard_normal((9, 11)), jnp.float32)
+    px = jnp.asarray(rng.standard_normal((9, 11)), jnp.float32)
+    py = jnp.asarray(rng.standard_normal((9, 11)), jnp.float32)
+    px = px.at[:, -1].set(0.0)  # the dual lives where the forward gradient is defined
+    py = py.at[-1, :].set(0.0)
+    ux, uy = tvl1_mod._forward_gradient(u)
+    lhs = float(jnp.sum(ux * px + uy * py))
+    rhs = -float(jnp.sum(u * tvl1_mod._divergence(px, py)))
+    assert abs(lhs - rhs) < 1e-4
+
+
+def test_sample_clamped_matches_scipy_map_coordinates():
+    rng = np.random.default_rng(2)
+    img = rng.random((13, 17)).astype(np.float32)
+    x = rng.uniform(-3, 20, (50,)).astype(np.float32)
+    y = rng.uniform(-3, 16, (50,)).astype(np.float32)
+    ref = scipy.ndimage.map_coordinates(
+        img.astype(np.float64), [np.clip(y, 0, 12), np.clip(x, 0, 16)], order=1, mode="nearest"
+    )
+    np.testing.assert_allclose(np.asarray(sample_clamped(img, x, y)), ref, atol=1e-6)
+    flow = rng.uniform(-2, 2, (13, 17, 2)).astype(np.float32)
+    ys, xs = np.mgrid[0:13, 0:17].astype(np.float32)
+    ref = cv2.remap(
+        img, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
+    np.testing.assert_allclose(np.asarray(warp_image(img, flow)), ref, atol=2e-2)  # cv2: 5-bit
+
+
+def _numpy_warp_reference(i0, i1, u, cfg, iterations):
+    """One TV-L1 warp at one scale, a plain NumPy transcription of IPOL's loop (float64)."""
+    h, w = i0.shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    p = np.pad(i1, 1, mode="edge")
+    i1x, i1y = 0.5 * (p[1:-1, 2:] - p[1:-1, :-2]), 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
+    xw, yw = xs + u[..., 0], ys + u[..., 1]
+    inside = (xw >= 0) & (xw <= w - 1) & (yw >= 0) & (yw <= h - 1)
+    coords = [np.clip(yw, 0, h - 1), np.clip(xw, 0, w - 1)]
+    warp = [
+        scipy.ndimage.map_coordinates(a, coords, order=1, mode="nearest") for a in (i1, i1x, i1y)
+    ]
+    i1w, gx, gy = warp[0], warp[1] * inside, warp[2] * inside
+    g2 = gx**2 + gy**2
+    rho_c = np.where(inside, i1w - gx * u[..., 0] - gy * u[..., 1] - i0, 0)
+    lt, taut = cfg.lambda_ * cfg.theta, cfg.tau / cfg.theta
+    u1, u2 = u[..., 0].copy(), u[..., 1].copy()
+    p11, p12, p21, p22 = (np.zeros((h, w)) for _ in range(4))
+
+    def div(a, b):
+        d = np.zeros((h, w))
+        for i in range(h):
+            for j in range(w):
+                dx = (a[i, j] if j < w - 1 else 0) - (a[i, j - 1] if j > 0 else 0)
+                dy = (b[i, j] if i < h - 1 else 0) - (b[i - 1, j] if i > 0 else 0)
+                d[i, j] = dx + dy
+        return d
+
+    def fgrad(a):
+        gx_, gy_ = np.zeros((h, w)), np.zeros((h, w))
+        gx_[:, :-1] = a[:, 1:] - a[:, :-1]
+        gy_[:-1, :] = a[1:, :] - a[:-1, :]
+        return gx_, gy_
+
+    for _ in range(iterations):
+        rho = rho_c + gx * u1 + gy * u2
+        d1, d2 = np.zeros((h, w)), np.zeros((h, w))
+        for i in range(h):
+            for j in range(w):
+                if rho[i, j] < -lt * g2[i, j]:
+                    d1[i, j], d2[i, j] = lt * gx[i, j], lt * gy[i, j]
+                elif rho[i, j] > lt * g2[i, j]:
+                    d1[i, j], d2[i, j] = -lt * gx[i, j], -lt * gy[i, j]
+                elif g2[i, j] > 1e-10:
+                    d1[i, j] = -rho[i, j] * gx[i, j] / g2[i, j]
+                    d2[i, j] = -rho[i, j] * gy[i, j] / g2[i, j]
+        u1 = u1 + d1 + cfg.theta * div(p11, p12)
+        u2 = u2 + d2 + cfg.theta * div(p21, p22)
+        a, b = fgrad(u1)
+        c, d = fgrad(u2)
+        n1, n2 = 1 + taut * np.hypot(a, b), 1 + taut * np.hypot(c, d)
+        p11, p12 = (p11 + taut * a) / n1, (p12 + taut * b) / n1
+        p21, p22 = (p21 + taut * c) / n2, (p22 + taut * d) / n2
+    return np.stack([u1, u2], -1)
+
+
+def test_one_warp_matches_numpy_transcription_of_ipol():
+    f0, f1, _, _ = make_pair(lambda x, y: (1.2 + 0 * x, -0.8 + 0 * y), h=20, w=24, seed=3)
+    i0, i1 = f0.astype(np.float64) * 255, f1.astype(np.float64) * 255
+    cfg = TVL1Config(epsilon=0.0, iterations=6)
+    u0 = np.full((20, 24, 2), 0.3)
+    ref = _numpy_warp_reference(i0, i1, u0, cfg, 6)
+    zeros = jnp.zeros((20, 24), jnp.float32)
+    i1j = jnp.asarray(i1, jnp.float32)
+    gx, gy = tvl1_mod._centred_gradient(i1j)
+    got, _ = tvl1_mod._solve_warp(
+        jnp.asarray(i0, jnp.float32), i1j, gx, gy, jnp.asarray(u0, jnp.float32), (zeros,) * 4, cfg
+    )
+    np.testing.assert_allclose(np.asarray(got), ref, atol=2e-3)
+
+
+# --- compute_flow -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method,tol", [("tvl1", 0.15), ("dis", 0.5), ("farneback", 0.6)])
+def test_compute_flow_methods_on_a_translating_clip(method, tol):
+    h, w = 48, 64
+    big = texture(h + 20, w + 20, seed=4)
+    frames = np.stack([big[10 - t : 10 - t + h, 10 - 2 * t : 10 - 2 * t + w] for t in range(4)])
+    # 3 pairs in batches of 2 (the last padded): the compilation of the eager/vmap test.
+    flows = compute_flow(frames, method=method, batch_size=2, config=SMALL)
+    assert flows.shape == (3, h, w, 2) and flows.dtype == np.float32
+    # Content moves by (+2, +1) px per frame; the interior avoids out-of-view borders.
+    err = np.linalg.norm(flows[:, 6:-6, 6:-6] - np.array([2.0, 1.0]), axis=-1).mean()
+    assert err < tol
+
+
+def test_compute_flow_bad_input():
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        compute_flow(np.zeros((1, 8, 8), np.float32))
+    with pytest.raises(ValueError, match="frame 1 holds NaN"):
+        compute_flow(np.stack([np.zeros((8, 8)), np.full((8, 8), np.nan)]))
+    with pytest.raises(ValueError, match="method"):
+        compute_flow(np.zeros((2, 8, 8), np.float32), method="lk")
+    with pytest.raises(ValueError, match="frames must be"):
+        compute_flow(np.zeros((2, 8, 8, 4), np.float32))

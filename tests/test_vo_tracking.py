@@ -1,0 +1,172 @@
+"""Direct SE(3) alignment: recovers known motions on rendered pairs (eagerly, under jit, under
+vmap), is at least as accurate as OpenCV's cv2.Odometry on the same pairs, has analytic
+Jacobians matching autodiff, and fails cleanly (converged=False, finite) on degenerate input."""
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from introspect_jax.vo import AlignConfig, align, align_batch
+from introspect_jax.vo import photometric as ph
+from introspect_jax.vo import synthetic as syn
+from introspect_jax.vo.metrics import pose_error
+from introspect_jax.vo.opencv_baseline import make_odometry, opencv_align
+
+MOTIONS = {
+    "small": syn.se3_matrix([0.005, 0.01, -0.003], [0.02, -0.01, 0.04]),
+    "large_translation": syn.se3_matrix([0.01, 0.02, -0.01], [0.12, -0.05, 0.3]),
+    "large_rotation": syn.se3_matrix([0.03, 0.14, 0.02], [0.03, 0.0, 0.05]),
+}
+
+
+def _idepth(depth):
+    return np.where(depth > 0, 1.0 / np.maximum(depth, 1e-6), 0.0).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def pairs():
+    scene = syn.default_scene(0)
+    return {k: syn.make_pair(T, size=(320, 240), scene=scene) for k, T in MOTIONS.items()}
+
+
+@pytest.mark.parametrize("name", list(MOTIONS))
+def test_recovers_known_motion_and_beats_opencv(pairs, name):
+    p = pairs[name]
+    r = align(p["image_ref"], _idepth(p["depth_ref"]), p["image_cur"], p["K"])
+    rot, tr = pose_error(np.asarray(r.T_cur_ref), p["T_cur_ref"])
+    motion = np.linalg.norm(p["T_cur_ref"][:3, 3])
+    assert bool(r.converged)
+    assert rot < 0.1 and tr < 0.01 * motion + 0.002, (rot, tr)
+    assert float(r.good_ratio) > 0.9 and int(r.num_points) > 500
+    ok, Rt = opencv_align(
+        make_odometry(p["K"]), p["image_ref"], p["depth_ref"], p["image_cur"], p["depth_cur"]
+    )
+    rot_cv, tr_cv = pose_error(Rt, p["T_cur_ref"])
+    assert rot <= rot_cv + 1e-3 and tr <= tr_cv + 1e-4, ((rot, tr), (rot_cv, tr_cv), ok)
+
+
+def test_eager_jit_vmap_identical(pairs):
+    names = list(MOTIONS)
+    refs = np.stack([pairs[n]["image_ref"] for n in names])
+    ids = np.stack([_idepth(pairs[n]["depth_ref"]) for n in names])
+    curs = np.stack([pairs[n]["image_cur"] for n in names])
+    K = pairs[names[0]]["K"]
+    eager = [align(refs[i], ids[i], curs[i], K) for i in range(len(names))]
+    jitted = jax.jit(lambda a, b, c: align(a, b, c, K))
+    batch = align_batch(refs, ids, curs, K)
+    for i in range(len(names)):
+        j = jitted(refs[i], ids[i], curs[i])
+        for f in eager[i]._fields:
+            np.testing.assert_array_equal(
+                np.asarray(getattr(j, f)), np.asarray(getattr(eager[i], f))
+            )
+            np.testing.assert_array_equal(
+                np.asarray(getattr(batch, f))[i], np.asarray(getattr(eager[i], f))
+            )
+    assert batch.T_cur_ref.shape == (3, 4, 4) and batch.converged.shape == (3,)
+
+
+def test_init_and_variance_weighting(pairs):
+    p = pairs["large_translation"]
+    d = _idepth(p["depth_ref"])
+    # With the variance weighting (LSD-SLAM) and an initial pose.
+    var = (0.05 * d) ** 2
+    T0 = syn.se3_matrix([0.0, 0.01, 0.0], [0.05, 0.0, 0.2]).astype(np.float32)
+    r2 = align(p["image_ref"], d, p["image_cur"], p["K"], idepth_var_ref=var, T_init=T0)
+    rot, tr = pose_error(np.asarray(r2.T_cur_ref), p["T_cur_ref"])
+    assert bool(r2.converged) and rot < 0.2 and tr < 0.01
+    # A wrong pose (no iterations) scores a worse quality than the aligned one.
+    bad = align(
+        p["image_ref"],
+        d,
+        p["image_cur"],
+        p["K"],
+        idepth_var_ref=var,
+        T_init=T0,
+        config=AlignConfig(iterations=(0, 0, 0, 0)),
+    )
+    assert float(bad.good_ratio) < float(r2.good_ratio) - 0.1 and float(bad.cost) > float(r2.cost)
+
+
+def test_jacobian_matches_autodiff(pairs):
+    p = pairs["small"]
+    img_ref = jnp.asarray(p["image_ref"])
+    K = jnp.asarray(p["K"], jnp.float32)
+    d = jnp.asarray(_idepth(p["depth_ref"]))
+    pts = ph.select_points(img_ref, d, (0.01 * d) ** 2, K, block=8, min_grad=0.02)
+    # The analytic J uses central-difference gradients sampled bilinearly; on a smooth image
+    # they equal the derivative of the interpolant, so finite differences must agree.
+    smooth = jnp.asarray(cv2.GaussianBlur(np.asarray(p["image_cur"]), (0, 0), 3.0))
+    stack = jnp.concatenate([smooth[..., None], ph.image_gradients(smooth)], -1)
+    T0 = jnp.asarray(p["T_cur_ref"], jnp.float32)
+    from introspect_jax.geometry import exp as se3_exp
+
+    def r_of(xi):
+        T = jnp.matmul(se3_exp(xi), T0, precision="highest")
+        return ph.residuals(T, pts, stack, K, sigma_i=4 / 255, huber=3.0).r
+
+    res = ph.residuals(T0, pts, stack, K, sigma_i=4 / 255, huber=3.0)
+    # Finite differences of the residual along each twist direction (central, 1e-3).
+    eps = 1e-3
+    fd = jnp.stack([(r_of(eps * e) - r_of(-eps * e)) / (2 * eps) for e in jnp.eye(6)], -1)
+    m = np.asarray(res.valid) & (np.abs(np.asarray(res.r)) < 0.05)
+    J, F = np.asarray(res.J)[m], np.asarray(fd)[m]
+    # Bilinear images are piecewise linear, so compare in aggregate (median relative error).
+    rel = np.linalg.norm(J - F, axis=1) / (np.linalg.norm(F, axis=1) + 1e-6)
+    assert np.median(rel) < 0.03, np.median(rel)
+    # The weights are LSD-SLAM's: huber * 1 / (sigma_I^2 + var * (dr/dd)^2) <= 1 / sigma_I^2.
+    w = np.asarray(res.weight)[np.asarray(res.valid)]
+    assert np.all(w > 0) and np.all(w <= (255 / 4) ** 2 * (1 + 1e-5))
+    H, g = ph.normal_equations(res)
+    np.testing.assert_allclose(H, H.T, rtol=1e-5)
+    assert np.all(np.linalg.eigvalsh(np.asarray(H, np.float64)) > 0)
+
+
+@pytest.mark.parametrize("case", ["constant", "saturated", "no_depth", "nan_depth"])
+def test_degenerate_input_is_finite_and_not_converged(pairs, case):
+    p = pairs["small"]
+    ref, cur, d = p["image_ref"], p["image_cur"], _idepth(p["depth_ref"])
+    if case == "constant":
+        ref = cur = np.full_like(ref, 0.4)
+    elif case == "saturated":
+        ref = cur = np.ones_like(ref)
+    elif case == "no_depth":
+        d = np.zeros_like(d)
+    else:
+        d = np.full_like(d, np.nan)
+    T0 = np.eye(4, dtype=np.float32)
+    T0[0, 3] = 0.01
+    var = np.full(d.shape, 1e-4, np.float32)  # same signature as the variance test: one compile
+    r = align(ref, d, cur, p["K"], idepth_var_ref=var, T_init=T0)
+    assert not bool(r.converged)
+    for f in r._fields:
+        assert np.all(np.isfinite(np.asarray(getattr(r, f), np.float64))), f
+    np.testing.assert_allclose(np.asarray(r.T_cur_ref), T0, atol=1e-6)
+    # Saturating only the current image (over-exposure) loses tracking as well.
+    if case == "saturated":
+        r2 = align(p["image_ref"], _idepth(p["depth_ref"]), np.ones_like(cur), p["K"])
+        assert not bool(r2.converged) and np.all(np.isfinite(np.asarray(r2.T_cur_ref)))
+
+
+def test_bad_arguments_raise():
+    img = np.zeros((48, 64), np.float32)
+    K = syn.default_K(64, 48)
+    with pytest.raises(ValueError, match="idepth_ref"):
+        align(img, np.zeros((10, 10), np.float32), img, K)
+    with pytest.raises(ValueError, match="K"):
+        align(img, img, img, np.eye(4))
+    with pytest.raises(ValueError, match="image_cur.*NaN"):
+        align(img, img, np.full_like(img, np.nan), K)
+    with pytest.raises(ValueError, match="divisible"):
+        align(
+            np.zeros((50, 64), np.float32),
+            np.zeros((50, 64), np.float32),
+            np.zeros((50, 64), np.float32),
+            K,
+        )
+    with pytest.raises(ValueError, match="iterations"):
+        AlignConfig(iterations=(1, 2))
+    with pytest.raises(ValueError, match="T_init"):
+        align(img, img, img, K, T_init=np.eye(3))
