@@ -137,14 +137,21 @@ def train_two_stack(
             step += 1
 
     eval_step = make_eval_step(metrics_fn)
-    eval_data = [
-        synthetic_motion.batch_for_step(seed + 10_000, i, batch_size=bs, size=s, length=L)
-        for i in range(cfg.eval_batches)
-    ]
     last_eval: dict[str, float] = {}
 
     def eval_fn(state: TrainState) -> dict[str, float]:
-        ms = [jax.device_get(eval_step(state, b)) for b in eval_data]
+        # Held-out batches (another seed), made on the fly: the same ones at every evaluation.
+        ms = [
+            jax.device_get(
+                eval_step(
+                    state,
+                    synthetic_motion.batch_for_step(
+                        seed + 10_000, i, batch_size=bs, size=s, length=L
+                    ),
+                )
+            )
+            for i in range(cfg.eval_batches)
+        ]
         out = {k: float(np.mean([m[k] for m in ms])) for k in ms[0]}
         last_eval.clear()
         last_eval.update(out)
