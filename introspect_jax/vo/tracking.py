@@ -40,7 +40,9 @@ class AlignConfig(Config):
     iterations: tuple[int, ...] = (4, 6, 10, 20)
     # Point selection: the strongest-gradient pixel of every block x block cell, with the block
     # size per level chosen so that about this many cells cover the level (DSO uses ~2000).
-    points_per_level: int = 1500
+    # 12000 (2x2 cells at 320x240) measured: forest-pair rotation errors 0.022-0.027 deg
+    # against 0.034-0.057 with 1500-6000 (benchmarks/vo.py), at about 2.5x the time.
+    points_per_level: int = 12000
     # Pyramid level on which the tracking-quality test is evaluated over all semi-dense pixels
     # (LSD-SLAM tests at its level 1 as well).
     quality_level: int = 1
@@ -48,8 +50,9 @@ class AlignConfig(Config):
     min_grad: float = 5.0 / 255.0
     # Photometric noise sigma_I, intensity units (LSD: 4 grey levels of 255).
     sigma_i: float = 4.0 / 255.0
-    # Huber threshold on the variance-normalised residual (LSD: 3).
-    huber: float = 3.0
+    # Huber threshold on the variance-normalised residual (LSD-SLAM uses 3; 1.5 measured lower
+    # errors on every benchmark pair, e.g. forest rotation 0.044 -> 0.038 deg at 1500 points).
+    huber: float = 1.5
     # LM damping: initial lambda, factor on success, on failure, first nonzero value.
     lm_lambda0: float = 0.0
     lm_success: float = 0.5
