@@ -9,7 +9,7 @@ camera frame x right, y down, z forward; ``K`` float64 (3, 3) pinhole intrinsics
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -105,9 +105,3 @@ class InMemorySequence:
     def stereo_depth(self, i: int) -> np.ndarray | None:
         d = self._get(self.stereo_depths, self._check(i))
         return None if d is None else np.asarray(d, np.float32)
-
-
-def iter_frames(seq: Sequence, start: int = 0, stop: int | None = None) -> Iterator[np.ndarray]:
-    """Yields RGB frames ``start..stop-1`` of ``seq``."""
-    for i in range(start, len(seq) if stop is None else stop):
-        yield seq.rgb(i)

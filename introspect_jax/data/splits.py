@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import warnings
-from collections.abc import Sequence
 
 Entry = tuple[str, int]
 
@@ -74,11 +73,3 @@ def drop_missing(entries: list[Entry], video_root: str | None, what: str) -> lis
         )
         print(f"{what}: {len(missing)} listed videos missing (left out)")
     return kept
-
-
-def class_counts(entries: Sequence[Entry], num_classes: int) -> list[int]:
-    """Videos per class of a split list."""
-    counts = [0] * num_classes
-    for _, label in entries:
-        counts[label] += 1
-    return counts

@@ -202,6 +202,17 @@ def _hard_core(xy: np.ndarray, radius: np.ndarray, gap: float) -> np.ndarray:
     return keep
 
 
+def _poisson_points(rng: np.random.Generator, density: float, cx: float, cy: float, half: float):
+    """A homogeneous Poisson process of ``density`` per m² in the square ``(cx, cy) ± half``.
+
+    Returns float64 (n, 2) points (x, y); the count, then all x, then all y are drawn from ``rng``.
+    """
+    n = int(rng.poisson(density * (2.0 * half) ** 2))
+    x = rng.uniform(cx - half, cx + half, n)
+    y = rng.uniform(cy - half, cy + half, n)
+    return np.stack([x, y], axis=-1).reshape(n, 2)
+
+
 def generate_forest(
     cfg: ForestConfig, rng: np.random.Generator, *, center=(0.0, 0.0), half_size: float = 60.0
 ) -> Forest:
@@ -222,15 +233,8 @@ def generate_forest(
     if not half_size > 0:
         raise ValueError(f"generate_forest: half_size must be > 0, got {half_size}")
     cx, cy = float(center[0]), float(center[1])
-    area = (2.0 * half_size) ** 2
-    n = int(rng.poisson(cfg.density * area))
-    xy = np.stack(
-        [
-            rng.uniform(cx - half_size, cx + half_size, n),
-            rng.uniform(cy - half_size, cy + half_size, n),
-        ],
-        axis=-1,
-    ).reshape(n, 2)
+    xy = _poisson_points(rng, cfg.density, cx, cy, half_size)
+    n = xy.shape[0]
     radius = rng.uniform(*cfg.trunk_radius, n)
     height = rng.uniform(*cfg.trunk_height, n)
     lean = np.deg2rad(rng.uniform(0.0, cfg.max_lean_deg, n))
@@ -256,14 +260,8 @@ def generate_forest(
     # The trunk ends inside the crown, never above it.
     height = np.minimum(height, (crown_z + 0.6 * crown_axes[:, 2]) / np.maximum(axis[:, 2], 1e-3))
 
-    nb = int(rng.poisson(cfg.bush_density * area))
-    bxy = np.stack(
-        [
-            rng.uniform(cx - half_size, cx + half_size, nb),
-            rng.uniform(cy - half_size, cy + half_size, nb),
-        ],
-        axis=-1,
-    ).reshape(nb, 2)
+    bxy = _poisson_points(rng, cfg.bush_density, cx, cy, half_size)
+    nb = bxy.shape[0]
     br = rng.uniform(*cfg.bush_radius, nb)
     bh = br * rng.uniform(0.5, 0.9, nb)
     bush_axes = np.stack([br * rng.uniform(0.8, 1.2, nb), br, bh], -1).reshape(nb, 3)
