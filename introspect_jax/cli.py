@@ -13,14 +13,19 @@ C = TypeVar("C", bound=Config)
 
 
 def add_config_args(parser: argparse.ArgumentParser, *, default_preset: str = "demo") -> None:
-    """Adds ``--preset``, ``--config`` (a JSON file), ``--set key=value`` and ``--workdir``."""
+    """Adds ``--config`` (a preset name or a JSON file), ``--preset`` (the same, names only),
+    ``--set key=value``, ``--workdir`` and ``--no-progress``."""
     parser.add_argument(
         "--preset",
         choices=PRESETS,
         default=default_preset,
         help="size preset: smoke (seconds), demo (CPU minutes), paper (GPU)",
     )
-    parser.add_argument("--config", default="", help="a config JSON file (overrides --preset)")
+    parser.add_argument(
+        "--config",
+        default="",
+        help="a preset name (smoke, demo, paper) or a config JSON file (overrides --preset)",
+    )
     parser.add_argument(
         "--set",
         action="append",
@@ -36,6 +41,8 @@ def add_config_args(parser: argparse.ArgumentParser, *, default_preset: str = "d
 
 def resolve_config(args: argparse.Namespace, cls: type[C], preset_fn: Callable[[str], C]) -> C:
     """The config from ``--config`` or ``--preset``, with ``--set`` overrides applied."""
+    if args.config in PRESETS:
+        args.preset, args.config = args.config, ""
     if args.config:
         if not os.path.isfile(args.config):
             raise SystemExit(f"--config: no such file: {args.config}")

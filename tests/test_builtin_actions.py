@@ -44,12 +44,25 @@ def test_layout_and_splits_read_by_the_official_readers(dataset):
     "name,axis,sign",
     [("PanRight", 0, 1), ("PanLeft", 0, -1), ("TiltDown", 1, 1), ("TiltUp", 1, -1)],
 )
-def test_clips_move_as_their_class_says(dataset, name, axis, sign):
+def test_actor_moves_as_its_class_says_relative_to_the_drifting_scene(name, axis, sign):
+    cfg = B.BuiltinActionsConfig(frames=6, width=128, height=96)
+    clip, masks = B.make_clip(name, np.random.default_rng(3), cfg, with_masks=True)
+    grey = [np.asarray(f.mean(-1), np.uint8) for f in clip]
+    flow = dis_flow(grey[2], grey[3])
+    inner = masks[2] & masks[3]
+    outer = ~(masks[2] | masks[3])
+    rel = np.median(flow[inner], axis=0) - np.median(flow[outer], axis=0)
+    assert sign * rel[axis] > 1.0
+    assert abs(rel[1 - axis]) < 0.75
+    assert np.abs(np.median(flow[outer], axis=0)).max() <= cfg.camera_drift + 0.5
+
+
+def test_written_clip_is_the_generated_one(dataset):
     _, paths = dataset
-    clip = read_video(paths["ucf101_videos"] / name / f"v_{name}_g01_c01.avi")
-    flow = dis_flow(clip[1], clip[2])
-    assert sign * float(np.median(flow[..., axis])) > 1.0
-    assert abs(float(np.median(flow[..., 1 - axis]))) < 0.5
+    clip = read_video(paths["ucf101_videos"] / "ZoomIn" / "v_ZoomIn_g01_c01.avi", as_uint8=True)
+    ref = B.make_clip("ZoomIn", np.random.default_rng((CFG.seed, 0, 4, 1, 1)), CFG)
+    assert clip.shape == ref.shape
+    assert np.abs(clip.astype(np.float32) - ref).mean() < 12.0  # XVID is lossy
 
 
 def test_rewrite_is_a_no_op_and_other_config_is_refused(dataset):

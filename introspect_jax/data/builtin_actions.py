@@ -1,11 +1,13 @@
 """A built-in action dataset: procedural motion clips written in the UCF-101 and HMDB-51 layouts.
 
 Without the real datasets, the flow-pretraining code still runs its real-data path on this:
-short clips of a textured scene seen by a camera that moves in a class-specific way, written
-once as XVID ``.avi`` files exactly where and how the official releases put theirs, with
+short clips of procedural motion classes, written once as XVID ``.avi`` files exactly where and how the official releases put theirs, with
 their split files (CRLF line endings, 1-based ``classInd.txt``; HMDB tags 1 / 2 / 0).
 
-Classes (motion of the image content; magnitudes random per clip):
+Each clip shows a textured disc (the actor) moving over a textured background while the
+whole scene drifts by a random camera motion; the class is the actor's motion (magnitudes
+random per clip), so it survives the mean-flow subtraction of the temporal stack's input.
+Classes:
 
 * UCF-like (CamelCase, ``UCF-101/<Class>/v_<Class>_gGG_cCC.avi``): ``PanLeft``, ``PanRight``,
   ``TiltUp``, ``TiltDown``, ``ZoomIn``, ``ZoomOut``, ``RollClockwise``,
@@ -60,6 +62,8 @@ class BuiltinActionsConfig(Config):
     ucf_groups: int = 25  # UCF groups (the official 25); split k tests on 7 of them
     ucf_clips_per_group: int = 1  # clips per class and group
     hmdb_clips_per_class: int = 20
+    object_radius: float = 0.3  # the actor disc's radius, fraction of min(width, height)
+    camera_drift: float = 1.0  # largest random scene drift, pixels per frame in x and y
     seed: int = 0
 
 
@@ -116,23 +120,46 @@ def _motion(name: str, t: np.ndarray, rng: np.random.Generator, fps: float):
     return dx, dy, ang, sc
 
 
-def make_clip(name: str, rng: np.random.Generator, cfg: BuiltinActionsConfig) -> np.ndarray:
-    """One clip of class ``name``: uint8 (frames, height, width, 3) RGB."""
+def make_clip(
+    name: str, rng: np.random.Generator, cfg: BuiltinActionsConfig, *, with_masks: bool = False
+):
+    """One clip of class ``name``: uint8 (frames, height, width, 3) RGB.
+
+    A textured disc (the "actor", radius ``cfg.object_radius`` of the frame's smaller side)
+    moves in the class's way over a textured background; the whole scene drifts by a random
+    camera motion (up to ``cfg.camera_drift`` px per frame in x and y), so the class is in the
+    actor's motion relative to the scene, which survives mean-flow subtraction, not in the
+    global motion, which it removes. With ``with_masks`` also returns bool (frames, h, w)
+    actor masks.
+    """
     h, w = cfg.height, cfg.width
-    tex = _texture(rng, h, w)
+    bg = _texture(rng, h, w)
+    fg = _texture(rng, h, w)
     t = np.arange(cfg.frames) / cfg.fps
     dx, dy, ang, sc = _motion(name, t, rng, cfg.fps)
-    c = (tex.shape[1] / 2, tex.shape[0] / 2)
+    dx = dx - (dx.max() + dx.min()) / 2  # the actor's path is centred on the frame
+    dy = dy - (dy.max() + dy.min()) / 2
+    cam = rng.uniform(-1.0, 1.0, 2) * cfg.camera_drift
+    radius = cfg.object_radius * min(h, w)
+    cbx, cby = bg.shape[1] / 2, bg.shape[0] / 2
+    cfx, cfy = fg.shape[1] / 2, fg.shape[0] / 2
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     out = np.empty((cfg.frames, h, w, 3), np.uint8)
+    masks = np.empty((cfg.frames, h, w), bool)
     for i in range(cfg.frames):
-        M = cv2.getRotationMatrix2D(c, float(ang[i]), float(sc[i]))
-        # Content moves by (dx, dy); the view is the centre crop of the warped texture.
-        M[0, 2] += dx[i] - (tex.shape[1] - w) / 2
-        M[1, 2] += dy[i] - (tex.shape[0] - h) / 2
-        out[i] = cv2.warpAffine(
-            tex, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
+        ox, oy = w / 2 + dx[i] + cam[0] * i, h / 2 + dy[i] + cam[1] * i
+        Mb = np.float32([[1, 0, cam[0] * i - (cbx - w / 2)], [0, 1, cam[1] * i - (cby - h / 2)]])
+        back = cv2.warpAffine(bg, Mb, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+        Mf = cv2.getRotationMatrix2D((cfx, cfy), float(ang[i]), float(sc[i]))
+        Mf[0, 2] += ox - cfx
+        Mf[1, 2] += oy - cfy
+        front = cv2.warpAffine(
+            fg, Mf, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
         )
-    return out
+        m = (xx - ox) ** 2 + (yy - oy) ** 2 <= (radius * sc[i]) ** 2
+        out[i] = np.where(m[..., None], front, back)
+        masks[i] = m
+    return (out, masks) if with_masks else out
 
 
 def _write_clip(path: Path, clip: np.ndarray, fps: float) -> None:

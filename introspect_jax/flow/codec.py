@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -140,6 +141,33 @@ def read_flow_images(
     folder = Path(folder)
     nx, ny = flow_image_names(index, fmt)
     return read_flow_image_pair(folder / nx, folder / ny, bound=bound)
+
+
+def read_quantised_stack(
+    folder: str | os.PathLike, indices: Iterable[int], *, fmt: str = "jpg"
+) -> np.ndarray:
+    """The stored uint8 images of flows ``indices`` (1-based), interleaved as a flow stack.
+
+    The data pipeline's reader: no dequantisation (4x less to move; :func:`dequantise` or the
+    device does it), no checks beyond readability, sizes agreeing.
+
+    Returns:
+      uint8 (H, W, 2L): channels ``x_1, y_1, x_2, y_2, ...`` for L = len(indices).
+    """
+    folder = Path(folder)
+    chans = []
+    for index in indices:
+        for name in flow_image_names(int(index), fmt):
+            path = folder / name
+            img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise FlowStoreError(f"flow image {path} is missing or not a readable image")
+            if chans and img.shape != chans[0].shape:
+                raise FlowStoreError(f"flow image {path} is {img.shape}, not {chans[0].shape}")
+            chans.append(img)
+    if not chans:
+        raise ValueError("read_quantised_stack: no indices")
+    return np.stack(chans, axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------

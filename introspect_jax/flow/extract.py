@@ -21,7 +21,7 @@ import multiprocessing
 import os
 import sys
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -96,7 +96,11 @@ class _Source:
     seq: Sequence | None = None  # or an in-memory / on-disk sequence
 
 
-def _sources(source: str | os.PathLike | Iterable[Sequence]) -> list[_Source]:
+def _sources(
+    source: str | os.PathLike | Mapping[str, str | os.PathLike] | Iterable[Sequence],
+) -> list[_Source]:
+    if isinstance(source, Mapping):
+        return [_Source(str(k), path=Path(p)) for k, p in sorted(source.items())]
     if isinstance(source, str | os.PathLike):
         root = Path(source)
         if root.is_file():
@@ -223,7 +227,7 @@ def _write_video_flows(frames: np.ndarray, folder: Path, src: _Source, config: E
 
 
 def extract_flow_store(
-    source: str | os.PathLike | Iterable[Sequence],
+    source: str | os.PathLike | Mapping[str, str | os.PathLike] | Iterable[Sequence],
     out_dir: str | os.PathLike,
     config: ExtractConfig | None = None,
     *,
@@ -232,7 +236,8 @@ def extract_flow_store(
     """Computes and stores the flow of every video (or sequence) of ``source``.
 
     Args:
-      source: a folder of videos (searched recursively), one video file, or an iterable of
+      source: a folder of videos (searched recursively), one video file, a mapping
+        ``{store key: video file}`` (e.g. the videos of a split list), or an iterable of
         :class:`~introspect_jax.data.sequence.Sequence` (grey frames of each).
       out_dir: root of the flow store; one folder per video (relative path, no extension).
       config: what to compute and how to store it.

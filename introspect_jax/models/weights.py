@@ -224,3 +224,73 @@ def merge_stack_params(params: Any, pretrained: Mapping[str, Any], stack: str) -
     out = dict(params)
     out[stack] = new_stack
     return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The pretrained temporal stack (pretrain_flow.py -> train_introspection.py).
+
+TEMPORAL_STACK_FILE = "temporal_stack.msgpack"
+TEMPORAL_STACK_META = "temporal_stack.json"
+
+
+def save_temporal_stack(
+    directory: str | os.PathLike, params: Mapping[str, Any], meta: Mapping[str, Any]
+) -> str:
+    """Writes a temporal stack's parameters (flax msgpack) and what they expect (JSON).
+
+    Args:
+      directory: where (the pretraining run folder).
+      params: the ``temporal`` subtree (conv1-5, fc6, fc7) of a trained model.
+      meta: ``{"stack": StackConfig dict, "image_size", "flow_length", "bound",
+        "mean_subtraction", ...}``: the input the stack was trained on.
+    Returns:
+      The path of the parameter file. Both files are written to temporary names first.
+    """
+    import json
+
+    from flax import serialization
+
+    directory = os.fspath(directory)
+    os.makedirs(directory, exist_ok=True)
+    path = os.path.join(directory, TEMPORAL_STACK_FILE)
+    data = serialization.msgpack_serialize(jax.tree.map(np.asarray, dict(params)))
+    for name, blob, mode in (
+        (TEMPORAL_STACK_FILE, data, "wb"),
+        (TEMPORAL_STACK_META, json.dumps(dict(meta), indent=2, sort_keys=True), "w"),
+    ):
+        tmp = os.path.join(directory, name + ".tmp")
+        with open(tmp, mode) as f:
+            f.write(blob)
+        os.replace(tmp, os.path.join(directory, name))
+    return path
+
+
+def load_temporal_stack(path: str | os.PathLike) -> tuple[dict, dict]:
+    """Reads :func:`save_temporal_stack`'s files: ``path`` is the folder or the msgpack file.
+
+    Returns:
+      ``(params, meta)``: the stack's parameter tree (NumPy arrays) and its JSON metadata.
+    Raises:
+      WeightFileError: missing or unreadable files (named).
+    """
+    import json
+
+    from flax import serialization
+
+    path = os.fspath(path)
+    directory = path if os.path.isdir(path) else os.path.dirname(path)
+    pfile = os.path.join(directory, TEMPORAL_STACK_FILE) if os.path.isdir(path) else path
+    mfile = os.path.join(directory, TEMPORAL_STACK_META)
+    for f in (pfile, mfile):
+        if not os.path.isfile(f):
+            raise WeightFileError(f"temporal stack: {f} does not exist (run pretrain_flow.py)")
+    try:
+        with open(pfile, "rb") as f:
+            params = serialization.msgpack_restore(f.read())
+        with open(mfile, encoding="utf-8") as f:
+            meta = json.load(f)
+    except Exception as e:  # noqa: BLE001 - any decoding error
+        raise WeightFileError(f"temporal stack {pfile}: unreadable ({e})") from e
+    if not isinstance(params, dict) or "conv1" not in params:
+        raise WeightFileError(f"temporal stack {pfile}: no conv1 in the parameters")
+    return params, meta

@@ -125,6 +125,7 @@ def train_loop(
             )
 
     step = start
+    data = None
     try:
         data = batches(start)
         while step < loop.total_steps:
@@ -155,6 +156,9 @@ def train_loop(
     except StopIteration as e:
         raise RuntimeError(f"the data ran out at step {step} of {loop.total_steps}") from e
     finally:
+        close = getattr(data, "close", None)  # stop loader workers (generators, grain)
+        if close is not None:
+            close()
         ckpt.close()
         writer.close()
     return state
