@@ -77,7 +77,7 @@ def test_flip_in_the_quantised_domain_is_exact():
     q = np.random.default_rng(1).integers(0, 256, (5, 6, 4), dtype=np.uint8)
     f = np.asarray(codec.dequantise(q))
     np.testing.assert_allclose(
-        codec.dequantise(action_clips.flip_quantised(q)),
+        codec.dequantise(codec.flip_quantised(q)),
         f[:, ::-1] * np.array([-1.0, 1.0, -1.0, 1.0]),
         atol=1e-5,
     )

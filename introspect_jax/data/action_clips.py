@@ -73,13 +73,6 @@ def flow_indices(start: int, length: int, num_flows: int) -> list[int]:
     return [min(start + t, num_flows) for t in range(length)]
 
 
-def flip_quantised(q: np.ndarray) -> np.ndarray:
-    """Mirror of a uint8 (H, W, 2L) stack, x-flow negated (exact: ``255 - q`` on even channels)."""
-    out = q[:, ::-1].copy()
-    out[..., 0::2] = 255 - out[..., 0::2]
-    return out
-
-
 def prepare_videos(
     dataset: str,
     head: int,
@@ -201,7 +194,7 @@ class ClipSampler:
         top = int(rng.integers(0, q.shape[0] - c + 1))
         left = int(rng.integers(0, q.shape[1] - c + 1))
         q = q[top : top + c, left : left + c]
-        q = flip_quantised(q) if rng.random() < 0.5 else np.ascontiguousarray(q)
+        q = codec.flip_quantised(q) if rng.random() < 0.5 else np.ascontiguousarray(q)
         return {"flow": q, "label": np.int32(v.label), "head": np.int32(head)}
 
 

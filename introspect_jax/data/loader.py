@@ -42,4 +42,3 @@ def iterate(ds: grain.MapDataset, *, workers: int = 2, prefetch: int = 2) -> Ite
         close = getattr(it, "close", None)
         if close is not None:
             close()
-

@@ -170,6 +170,13 @@ def read_quantised_stack(
     return np.stack(chans, axis=-1)
 
 
+def flip_quantised(q: np.ndarray) -> np.ndarray:
+    """Mirror of a uint8 (H, W, 2L) stack, x-flow negated (exact: ``255 - q`` on even channels)."""
+    out = q[:, ::-1].copy()
+    out[..., 0::2] = 255 - out[..., 0::2]
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # .flo
 

@@ -1,0 +1,399 @@
+"""The introspection dataset: (frame, flow stack, targets) from sequences, cached per sequence.
+
+For every sequence and every perception system the perception runs **once** and is reduced to
+per-frame records, cached as ``<cache>/targets/<system>/<sequence>.npz``:
+
+* ``failure`` = 1 - y_i, where y_i is the paper's task score: the fraction of the 78 library
+  trajectories whose collision label from the perception's depth equals the label from stereo
+  depth (:func:`introspect_jax.introspection.targets.trajectory_agreement`);
+* ``error``: mean |inverse depth - 1 / stereo depth| on the pixels where both exist (1/m), the
+  error of the EFR evaluation ("mean reconstruction error w.r.t. stereo"); NaN on frames with
+  fewer than ``min_pixels`` such pixels (left out of the EFR, and counted);
+* ``confidence``: the perception's own mean per-pixel inverse-depth variance (the baseline);
+* the two label sets, and the estimator's seconds per frame.
+
+The learned estimators (depth CNN, patch regression) are fitted on training sequences only.
+Their training-sequence targets are **cross-fitted** (``crossfit_folds``): the training
+sequences are cut into folds, and each fold's targets come from an estimator fitted on the
+other folds, so the introspection model learns from out-of-sample failures, as it will meet
+them; the validation targets come from an estimator fitted on all training sequences.
+
+Flow comes from the flow store (:func:`introspect_jax.flow.extract.extract_flow_store` on the
+sequences, frames resized to ``flow_size`` first), extracted once. The network's inputs are
+made on the host in grain workers (:class:`FrameReader`): the RGB frame resized to S x S and
+the L flows ending at the frame (flow j is from frame j-1 to frame j; the first frames repeat
+flow 1), each stored uint8 image resized to S x S; the device dequantises, scales the vectors
+to the S x S image (``flow_scale``) and subtracts each channel's mean flow. No flips or crops:
+the target depends on where obstacles are in the whole frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from introspect_jax.configs import Config
+from introspect_jax.flow import codec
+from introspect_jax.flow.extract import ExtractConfig, extract_flow_store
+from introspect_jax.perception.base import PerceptionOutput, make_perception
+from introspect_jax.perception.depth_cnn import DepthCNNConfig
+from introspect_jax.perception.patch_regression import PatchRegressionConfig
+from introspect_jax.planning.collision import CollisionConfig, label_depth_batch
+from introspect_jax.planning.library import LibraryConfig, trajectory_library
+from introspect_jax.vo.pipeline import VOConfig
+
+SYSTEMS = ("vo", "depth_cnn", "patch_regression")
+TARGET_KEYS = ("failure", "error", "confidence", "labels", "labels_stereo", "pixels")
+
+
+@dataclasses.dataclass(frozen=True)
+class IntrospectionDataConfig(Config):
+    """How sequences become introspection examples."""
+
+    # Perception systems, each with its own targets (subset of SYSTEMS, in that order).
+    systems: tuple[str, ...] = SYSTEMS
+    # Frames are resized to this (width, height) before the flow.
+    flow_size: tuple[int, int] = (160, 120)
+    # L: flows per stack.
+    flow_length: int = 10
+    # Network input side S (frame and flow stack are resized to S x S).
+    image_size: int = 115
+    # Flow extraction.
+    extract: ExtractConfig = ExtractConfig(workers=1)
+    # Collision labels (the same for perception and stereo depth).
+    collision: CollisionConfig = CollisionConfig()
+    # The 78-trajectory library.
+    library: LibraryConfig = LibraryConfig()
+    # Frames with fewer common pixels get a NaN error (kept for training, not for the EFR).
+    min_pixels: int = 50
+    # Cross-fitting folds of the learned estimators' training targets (<= 1: in-sample).
+    crossfit_folds: int = 2
+    # The three estimators.
+    vo: VOConfig = VOConfig(progress=False)
+    depth_cnn: DepthCNNConfig = DepthCNNConfig()
+    patch_regression: PatchRegressionConfig = PatchRegressionConfig()
+
+    def __post_init__(self):
+        bad = [s for s in self.systems if s not in SYSTEMS]
+        if bad or not self.systems:
+            raise ValueError(f"systems: unknown {bad}; choose from {SYSTEMS}")
+        if self.flow_length < 1 or self.image_size < 1:
+            raise ValueError("flow_length and image_size must be >= 1")
+
+    @property
+    def flow_scale(self) -> tuple[float, float]:
+        """Factors (x, y) taking flow-size pixels to S x S input pixels."""
+        return self.image_size / self.flow_size[0], self.image_size / self.flow_size[1]
+
+
+# ---------------------------------------------------------------------------------------------
+# Targets.
+
+
+def inverse_to_depth(idepth: np.ndarray) -> np.ndarray:
+    """float32 depth (m, 0 where unknown) of an inverse-depth map (1/m, 0 where unknown)."""
+    idepth = np.asarray(idepth, np.float32)
+    ok = np.isfinite(idepth) & (idepth > 0)
+    return np.where(ok, 1.0 / np.where(ok, idepth, 1.0), 0.0).astype(np.float32)
+
+
+def sequence_targets(
+    out: PerceptionOutput,
+    stereo_depth: np.ndarray,
+    K: np.ndarray,
+    paths: np.ndarray,
+    cfg: IntrospectionDataConfig,
+    *,
+    chunk: int = 16,
+) -> dict[str, np.ndarray]:
+    """Per-frame targets of one perception output against stereo depth.
+
+    Args:
+      out: the perception's (N, H, W) inverse depth and variance.
+      stereo_depth: float32 (N, H, W) metres, 0 invalid.
+      K: (3, 3) intrinsics.
+      paths: (T, S, 3) library.
+    Returns:
+      ``failure`` (N,) in [0, 1], ``error`` (N,) 1/m (NaN: too few pixels), ``confidence``
+      (N,) 1/m^2, ``labels`` / ``labels_stereo`` bool (N, T), ``pixels`` int32 (N,).
+    """
+    import jax.numpy as jnp
+
+    from introspect_jax.introspection.metrics import confidence_baseline
+    from introspect_jax.introspection.targets import idepth_error, trajectory_agreement
+
+    n = len(out.idepth)
+    if stereo_depth.shape != out.idepth.shape:
+        raise ValueError(
+            f"stereo depth {stereo_depth.shape} and perception {out.idepth.shape} differ"
+        )
+    res: dict[str, list] = {k: [] for k in TARGET_KEYS}
+    for s in range(0, n, chunk):
+        idep = out.idepth[s : s + chunk]
+        st = stereo_depth[s : s + chunk]
+        lp = np.asarray(label_depth_batch(inverse_to_depth(idep), K, paths, cfg=cfg.collision))
+        ls = np.asarray(label_depth_batch(st, K, paths, cfg=cfg.collision))
+        err, count = idepth_error(idep, st, min_pixels=cfg.min_pixels)
+        conf = confidence_baseline(
+            jnp.asarray(out.idepth_var[s : s + chunk]), jnp.asarray(idep > 0)
+        )
+        res["failure"].append(1.0 - np.asarray(trajectory_agreement(lp, ls)))
+        res["error"].append(np.asarray(err))
+        res["confidence"].append(np.asarray(conf))
+        res["labels"].append(lp)
+        res["labels_stereo"].append(ls)
+        res["pixels"].append(np.asarray(count))
+    return {k: np.concatenate(v).astype(v[0].dtype) for k, v in res.items()}
+
+
+def _stereo(seq) -> np.ndarray:
+    out = []
+    for i in range(len(seq)):
+        d = seq.stereo_depth(i)
+        if d is None:
+            raise ValueError(
+                f"sequence {seq.name}: frame {i} has no stereo depth (the targets need it)"
+            )
+        out.append(np.asarray(d, np.float32))
+    return np.stack(out)
+
+
+def _target_file(cache: Path, system: str, name: str) -> Path:
+    return cache / "targets" / system / f"{name}.npz"
+
+
+def _save_targets(path: Path, targets: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".part.npz")
+    np.savez(tmp, meta=np.asarray(json.dumps(dict(meta))), **targets)
+    os.replace(tmp, path)
+
+
+def load_targets(path: str | os.PathLike) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """A cached target file -> ``(targets, meta)``; raises ``ValueError`` naming a bad file."""
+    try:
+        with np.load(path) as z:
+            targets = {k: z[k] for k in TARGET_KEYS}
+            meta = json.loads(str(z["meta"]))
+    except (OSError, KeyError, ValueError) as e:
+        raise ValueError(f"target cache {path} is unreadable ({e}); delete it to recompute") from e
+    return targets, meta
+
+
+def _folds(names: Sequence[str], k: int) -> list[list[str]]:
+    """Contiguous folds of the training sequences."""
+    k = max(1, min(k, len(names)))
+    return [list(f) for f in np.array_split(np.asarray(names, dtype=object), k)]
+
+
+def build_targets(
+    train: Sequence,
+    val: Sequence,
+    cache_dir: str | os.PathLike,
+    cfg: IntrospectionDataConfig,
+    *,
+    progress: bool = True,
+) -> dict[str, dict[str, dict[str, np.ndarray]]]:
+    """Runs every perception system once per sequence (cached) and returns the targets.
+
+    Args:
+      train, val: the training and validation sequences (contiguous split by sequence).
+      cache_dir: cache root (``targets/<system>/<sequence>.npz``, fitted estimators in
+        ``estimators/<system>/<fold>``).
+    Returns:
+      ``{system: {sequence name: targets}}`` (keys of :func:`sequence_targets`) with
+      ``seconds_per_frame`` (a 0-d array) added.
+    """
+    from tqdm.auto import tqdm
+
+    cache = Path(cache_dir)
+    paths, _ = trajectory_library(cfg.library)
+    seqs = {s.name: s for s in [*train, *val]}
+    if len(seqs) != len(train) + len(val):
+        raise ValueError("sequence names must be unique across train and val")
+    stereo: dict[str, np.ndarray] = {}
+    out: dict[str, dict[str, dict[str, np.ndarray]]] = {}
+    train_names = [s.name for s in train]
+    for system in cfg.systems:
+        out[system] = {}
+        # Which estimator (fitted on which sequences) produces each sequence's targets.
+        if system == "vo":
+            plan = [(None, list(seqs))]
+        else:
+            folds = _folds(train_names, cfg.crossfit_folds) if cfg.crossfit_folds > 1 else []
+            plan = [
+                ([n for n in train_names if n not in f], f)
+                for f in folds
+                if len(f) < len(train_names)
+            ]
+            done_train = {n for _, f in plan for n in f}
+            plan.append(
+                (
+                    train_names,
+                    [s.name for s in val] + [n for n in train_names if n not in done_train],
+                )
+            )
+        for fit_on, targets_for in plan:
+            todo = [n for n in targets_for if not _target_file(cache, system, n).is_file()]
+            if todo:
+                est = _estimator(system, cfg, fit_on, seqs, cache, progress=progress)
+                for name in tqdm(todo, desc=f"targets {system}", disable=not progress, leave=False):
+                    seq = seqs[name]
+                    res = est.run(seq, progress=False)
+                    if name not in stereo:
+                        stereo[name] = _stereo(seq)
+                    t = sequence_targets(res, stereo[name], np.asarray(seq.K), paths, cfg)
+                    meta = {
+                        "system": system,
+                        "sequence": name,
+                        "fitted_on": fit_on,
+                        "seconds_per_frame": res.seconds_per_frame,
+                    }
+                    _save_targets(_target_file(cache, system, name), t, meta)
+            for name in targets_for:
+                t, meta = load_targets(_target_file(cache, system, name))
+                if len(t["failure"]) != len(seqs[name]):
+                    raise ValueError(
+                        f"target cache {_target_file(cache, system, name)} has "
+                        f"{len(t['failure'])} frames, the sequence {len(seqs[name])}; delete it"
+                    )
+                t["seconds_per_frame"] = np.asarray(meta["seconds_per_frame"])
+                out[system][name] = t
+    return out
+
+
+def _estimator(system, cfg, fit_on, seqs, cache: Path, *, progress: bool):
+    """The perception system, fitted on ``fit_on`` (cached under ``estimators/``)."""
+    if system == "vo":
+        return make_perception("vo", config=cfg.vo)
+    est = make_perception(system, config=getattr(cfg, system))
+    key = "all" if fit_on is None else "fit_" + "_".join(sorted(fit_on))[:120]
+    folder = cache / "estimators" / system / key
+    if (folder / "params.msgpack").is_file():
+        try:
+            return est.load(folder)
+        except ValueError:
+            pass  # another config: refit
+    t0 = time.perf_counter()
+    est.fit([seqs[n] for n in fit_on], progress=progress)
+    est.save(folder)
+    print(
+        f"{system}: fitted on {len(fit_on)} sequences in {time.perf_counter() - t0:.1f} s",
+        file=sys.stderr,
+    )
+    return est
+
+
+# ---------------------------------------------------------------------------------------------
+# Network inputs.
+
+
+def extract_flows(
+    sequences: Sequence,
+    store_dir: str | os.PathLike,
+    cfg: IntrospectionDataConfig,
+    *,
+    progress=True,
+) -> None:
+    """The flow store of the sequences (frames at ``flow_size``), extracted where missing."""
+    ex = dataclasses.replace(cfg.extract, size=tuple(cfg.flow_size))
+    report = extract_flow_store(list(sequences), store_dir, ex, progress=progress)
+    if report.failed:
+        raise RuntimeError(report.summary())
+
+
+def stack_indices(t: int, length: int, num_frames: int) -> list[int]:
+    """1-based flow indices of the stack of frame ``t`` (0-based): the L flows ending at t,
+    clamped to ``[1, num_frames - 1]`` (the first frames repeat flow 1)."""
+    last = max(1, num_frames - 1)
+    return [min(max(t - length + 1 + j, 1), last) for j in range(length)]
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameRef:
+    """One example: a frame of a sequence on disk or in memory."""
+
+    sequence: int  # index into the reader's sequences
+    frame: int  # 0-based frame index
+
+
+class FrameReader:
+    """Example ``i`` -> ``{"frame": uint8 (S, S, 3), "flow": uint8 (S, S, 2L), "failure":
+    float32 (systems,), "index": int32}`` for ``refs[i]`` (picklable, for grain workers).
+
+    Args:
+      sequences: the sequences (objects with ``rgb(i)`` and ``name``; those on disk pickle as
+        their folders).
+      store_dir: the flow store of :func:`extract_flows`.
+      refs: the examples.
+      failure: float32 (len(refs), systems) targets (zeros when unknown).
+    """
+
+    def __init__(self, sequences, store_dir, refs: Sequence[FrameRef], failure, cfg):
+        self.sequences = list(sequences)
+        self.store = Path(store_dir)
+        self.refs = list(refs)
+        self.failure = np.asarray(failure, np.float32)
+        self.size = int(cfg.image_size)
+        self.length = int(cfg.flow_length)
+        self.formats = [codec.read_marker(self.store / s.name)["format"] for s in self.sequences]
+
+    def __call__(self, index: int) -> dict[str, np.ndarray]:
+        index = int(index)
+        ref = self.refs[index]
+        seq = self.sequences[ref.sequence]
+        S = self.size
+        rgb = np.asarray(seq.rgb(ref.frame), np.float32)
+        frame = cv2.resize(rgb, (S, S), interpolation=cv2.INTER_AREA)
+        frame = np.clip(np.rint(frame * 255.0), 0, 255).astype(np.uint8)
+        q = codec.read_quantised_stack(
+            self.store / seq.name,
+            stack_indices(ref.frame, self.length, len(seq)),
+            fmt=self.formats[ref.sequence],
+        )
+        q = resize_area(q, (S, S))
+        return {
+            "frame": frame,
+            "flow": q,
+            "failure": self.failure[index],
+            "index": np.int32(index),
+        }
+
+
+def resize_area(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """OpenCV area resize of (H, W, C) to (size[1], size[0], C) for any C (4 at a time)."""
+    parts = []
+    for c in range(0, img.shape[-1], 4):
+        r = cv2.resize(
+            np.ascontiguousarray(img[..., c : c + 4]), size, interpolation=cv2.INTER_AREA
+        )
+        parts.append(r if r.ndim == 3 else r[..., None])
+    return np.concatenate(parts, axis=-1)
+
+
+def frame_refs(sequences: Sequence) -> list[FrameRef]:
+    """Every frame of every sequence, in order."""
+    return [FrameRef(k, i) for k, s in enumerate(sequences) for i in range(len(s))]
+
+
+def stack_targets(
+    targets: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]],
+    sequences: Sequence,
+    systems: Sequence[str],
+    key: str = "failure",
+) -> np.ndarray:
+    """float32 (frames, systems): ``key`` of every frame of ``sequences`` (in order)."""
+    cols = [
+        np.concatenate([np.asarray(targets[s][seq.name][key], np.float32) for seq in sequences])
+        for s in systems
+    ]
+    return np.stack(cols, axis=-1)

@@ -1,0 +1,348 @@
+"""The introspection dataset, model inputs, composed steps and the online introspector."""
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from introspect_jax.data.sequence import InMemorySequence
+from introspect_jax.flow import codec
+from introspect_jax.introspection import dataset as D
+from introspect_jax.introspection import model as IM
+from introspect_jax.perception.base import PerceptionOutput
+from introspect_jax.planning.collision import CollisionConfig, label_depth
+from introspect_jax.planning.library import trajectory_library
+
+
+def test_stack_indices_are_the_flows_ending_at_the_frame():
+    assert D.stack_indices(0, 4, 10) == [1, 1, 1, 1]
+    assert D.stack_indices(2, 4, 10) == [1, 1, 1, 2]
+    assert D.stack_indices(6, 4, 10) == [3, 4, 5, 6]
+    assert D.stack_indices(9, 3, 10) == [7, 8, 9]
+
+
+def test_failure_bins_match_numpy_digitize():
+    f = np.array([0.0, 0.049, 0.05, 0.1, 0.15, 0.7, 1.0])
+    edges = (0.05, 0.15)
+    np.testing.assert_array_equal(np.asarray(IM.failure_bins(f, edges)), np.digitize(f, edges))
+    # Per-system edges: (N, S) failures with (S, K-1) edges.
+    per = np.array([[0.05, 0.15], [0.3, 0.6]])
+    ff = np.stack([f, f[::-1]], axis=-1)
+    want = np.stack([np.digitize(ff[:, k], per[k]) for k in range(2)], axis=-1)
+    np.testing.assert_array_equal(np.asarray(IM.failure_bins(ff, per)), want)
+
+
+def test_quantile_edges_balance_the_classes():
+    rng = np.random.default_rng(0)
+    f = np.concatenate([np.zeros((300, 1)), rng.random((600, 1))])  # a third exactly 0
+    f = np.concatenate([f, rng.random((900, 1)) * 0.1], axis=1)
+    e = IM.quantile_edges(f, 3)
+    assert e.shape == (2, 2) and np.all(np.diff(e, axis=1) > 0)
+    counts = np.stack(
+        [np.bincount(np.asarray(IM.failure_bins(f, e))[:, k], minlength=3) for k in range(2)]
+    )
+    assert np.all(np.abs(counts - 300) <= 2)
+
+
+def test_prepare_inputs_against_numpy():
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (2, 5, 5, 3), dtype=np.uint8)
+    flow = rng.integers(0, 256, (2, 5, 5, 4), dtype=np.uint8)
+    x, f = IM.prepare_inputs(frame, flow, (0.5, 2.0), "caffe")
+    ref = frame[..., ::-1].astype(np.float32) - np.array([104.0, 117.0, 123.0])
+    np.testing.assert_allclose(np.asarray(x), ref, atol=1e-4)
+    g = codec.dequantise(flow) * np.array([0.5, 2.0, 0.5, 2.0])
+    g = g - g.mean(axis=(1, 2), keepdims=True)
+    np.testing.assert_allclose(np.asarray(f), g, atol=1e-4)
+    x, _ = IM.prepare_inputs(frame, flow, (1.0, 1.0), "unit")
+    np.testing.assert_allclose(np.asarray(x), frame / 255.0 - 0.5, atol=1e-6)
+    with pytest.raises(ValueError, match="normalisation"):
+        IM.prepare_inputs(frame, flow, (1.0, 1.0), "bgr")
+
+
+def _tiny_output(rng, n=3, h=48, w=64):
+    idepth = rng.uniform(0.05, 1.0, (n, h, w)).astype(np.float32)
+    idepth[:, :, : w // 3] = 0.0  # not estimated
+    idepth[2] = 0.0  # a frame with no estimate at all
+    var = np.where(idepth > 0, rng.uniform(1e-4, 1e-2, (n, h, w)), 0.0).astype(np.float32)
+    stereo = rng.uniform(0.8, 12.0, (n, h, w)).astype(np.float32)
+    stereo[:, :5] = 0.0  # invalid stereo
+    return PerceptionOutput(idepth, var, 0.01), stereo
+
+
+def test_sequence_targets_against_a_direct_computation():
+    rng = np.random.default_rng(1)
+    out, stereo = _tiny_output(rng)
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    cfg = D.IntrospectionDataConfig(min_pixels=10)
+    paths, _ = trajectory_library(cfg.library)
+    t = D.sequence_targets(out, stereo, K, paths, cfg, chunk=2)
+    for i in range(3):
+        idep = out.idepth[i]
+        depth = np.where(idep > 0, 1.0 / np.maximum(idep, 1e-12), 0.0)
+        lp = np.asarray(label_depth(depth, K, paths, cfg=CollisionConfig()))
+        ls = np.asarray(label_depth(stereo[i], K, paths, cfg=CollisionConfig()))
+        np.testing.assert_array_equal(t["labels"][i], lp)
+        np.testing.assert_allclose(t["failure"][i], np.mean(lp != ls), atol=1e-6)
+        both = (idep > 0) & (stereo[i] > 0)
+        if both.sum() >= 10:
+            ref = np.abs(idep[both] - 1.0 / stereo[i][both]).mean()
+            np.testing.assert_allclose(t["error"][i], ref, rtol=1e-5)
+            np.testing.assert_allclose(
+                t["confidence"][i], out.idepth_var[i][idep > 0].mean(), rtol=1e-5
+            )
+        else:
+            assert np.isnan(t["error"][i])
+        assert t["pixels"][i] == both.sum()
+
+
+@pytest.fixture(scope="module")
+def tiny_sequences(tmp_path_factory):
+    rng = np.random.default_rng(2)
+    seqs = []
+    for k in range(2):
+        n, h, w = 5, 36, 48
+        frames = rng.random((n, h, w, 3)).astype(np.float32)
+        seqs.append(
+            InMemorySequence(
+                name=f"s{k}",
+                K=np.array([[40.0, 0, 24], [0, 40.0, 18], [0, 0, 1]]),
+                image_size=(w, h),
+                fps=20.0,
+                timestamps=np.arange(n) / 20.0,
+                poses=np.full((n, 4, 4), np.nan),
+                frames=frames,
+            )
+        )
+    store = tmp_path_factory.mktemp("flows")
+    cfg = D.IntrospectionDataConfig(
+        flow_size=(40, 30),
+        flow_length=3,
+        image_size=20,
+        extract=D.ExtractConfig(method="dis", workers=0, fmt="png"),
+    )
+    D.extract_flows(seqs, store, cfg, progress=False)
+    return seqs, store, cfg
+
+
+def test_frame_reader_builds_the_documented_inputs(tiny_sequences):
+    seqs, store, cfg = tiny_sequences
+    refs = D.frame_refs(seqs)
+    fail = np.arange(len(refs) * 2, dtype=np.float32).reshape(-1, 2)
+    reader = D.FrameReader(seqs, store, refs, fail, cfg)
+    item = reader(7)  # sequence 1, frame 2
+    ref = refs[7]
+    assert (ref.sequence, ref.frame) == (1, 2)
+    rgb = cv2.resize(seqs[1].rgb(2), (20, 20), interpolation=cv2.INTER_AREA)
+    np.testing.assert_array_equal(
+        item["frame"], np.clip(np.rint(rgb * 255), 0, 255).astype(np.uint8)
+    )
+    q = codec.read_quantised_stack(store / "s1", [1, 1, 2], fmt="png")
+    ref_flow = np.stack(
+        [cv2.resize(q[..., c], (20, 20), interpolation=cv2.INTER_AREA) for c in range(6)], -1
+    )
+    np.testing.assert_array_equal(item["flow"], ref_flow)
+    np.testing.assert_array_equal(item["failure"], fail[7])
+    assert D.stack_targets(
+        {"vo": {"s0": {"failure": np.zeros(5)}, "s1": {"failure": np.ones(5)}}}, seqs, ["vo"]
+    ).shape == (10, 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# The whole run (smoke config), its online introspector and the composed eval step.
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    from test_experiments import _load
+
+    root = tmp_path_factory.mktemp("introspection")
+    mod = _load("train_introspection")
+    args = [
+        "--config",
+        "smoke",
+        "--workdir",
+        str(root / "run"),
+        "--data-root",
+        str(root / "forest"),
+        "--no-progress",
+        "--no-temporal-weights",
+    ]
+    return mod, root, args, mod.main(args)
+
+
+def test_train_introspection_end_to_end(smoke_run):
+    import json
+
+    _, root, _, res = smoke_run
+    run = root / "run"
+    for name in (
+        "metrics.json",
+        "efr.png",
+        "introspector.msgpack",
+        "introspector.json",
+        "config.json",
+    ):
+        assert (run / name).is_file(), name
+    assert list((run / "tb").glob("events*")) and list((run / "ckpt").iterdir())
+    m = json.loads((run / "metrics.json").read_text())
+    assert set(m["systems"]) == {"vo", "depth_cnn", "patch_regression"}
+    preds = np.load(run / "predictions.npz")
+    for s, r in m["systems"].items():
+        for e in ("task", "depth"):
+            assert r[e]["frames"] + r[e]["frames_without_error"] == m["val_frames"]
+            assert set(r[e]["scores"]) == {"introspection", "confidence", "softmax"}
+            assert r[e]["oracle_area"] <= r[e]["scores"]["introspection"]["area"] + 1e-9
+        assert m["timing"]["perception_s"][s] > 0
+        assert preds[s].shape == (m["val_frames"], 5)
+        assert np.all((preds[s][:, 0] >= 0) & (preds[s][:, 0] <= 1))
+    assert m["timing"]["introspection_total_s"] > 0
+    png = cv2.imread(str(run / "efr.png"))
+    assert png is not None and png.shape[1] > 2 * png.shape[0]  # three panels side by side
+
+
+def test_train_introspection_resumes_from_its_checkpoint_and_cache(smoke_run):
+    import json
+
+    mod, root, args, _ = smoke_run
+    mod.main([*args, "--set", "loop.total_steps=6"])
+    steps = [
+        json.loads(x)["step"] for x in (root / "run" / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert max(steps) == 6 and steps.count(2) == 1  # steps 1-4 were not redone
+    assert json.loads((root / "run" / "metrics.json").read_text())["steps"] == 6
+
+
+def test_train_introspection_names_a_temporal_stack_that_does_not_fit(tmp_path, capsys):
+    from test_experiments import _load
+
+    from introspect_jax.models.weights import save_temporal_stack
+
+    save_temporal_stack(tmp_path, {"conv1": {"kernel": np.zeros((3, 3, 2, 4))}}, {"flow_length": 9})
+    with pytest.raises(SystemExit):
+        _load("train_introspection").main(
+            [
+                "--config",
+                "smoke",
+                "--workdir",
+                str(tmp_path / "run"),
+                "--temporal-weights",
+                str(tmp_path),
+            ]
+        )
+    assert "flow_length: file 9 vs model 4" in capsys.readouterr().err
+
+
+def test_introspector_is_one_jitted_call_and_stacks_as_training(smoke_run):
+    from introspect_jax.data.formats import read_sequence
+    from introspect_jax.flow.tv_l1 import tvl1
+    from introspect_jax.introspection.online import Introspector, _quantised
+
+    _, root, _, _ = smoke_run
+    intro = Introspector.load(root / "run")
+    seq = read_sequence(sorted((root / "forest").glob("seq_*"))[-1])
+    scores = [intro.update(seq.rgb(i)) for i in range(4)]
+    assert all(0.0 <= s <= 1.0 for s in scores)
+    assert intro._step._cache_size() == 1  # one compiled function for every frame
+    assert intro.alert == (scores[-1] > 0.5)
+    # The flow buffer after frames 0..3 (L = 4) is [f1, f1, f2, f3], as the dataset stacks it.
+    w, h = intro.config.data.flow_size
+    grey = [
+        jax.image.resize(
+            jnp.asarray(seq.rgb(i)) @ jnp.array([0.299, 0.587, 0.114]),
+            (h, w),
+            "linear",
+            antialias=True,
+        )
+        for i in range(4)
+    ]
+    f = [None] + [
+        tvl1(grey[i - 1], grey[i], config=intro.config.data.extract.tvl1) for i in (1, 2, 3)
+    ]
+    q = [None] + [_quantised(x, 20.0) * (40.0 / 255.0) - 20.0 for x in f[1:]]
+    ref = np.stack([q[1], q[1], q[2], q[3]])
+    np.testing.assert_allclose(np.asarray(intro.state.flows), ref, atol=2e-3)
+    with pytest.raises(ValueError, match="RGB frame"):
+        intro.update(np.zeros((4, 4)))
+    with pytest.raises(ValueError, match="NaN"):
+        intro.update(np.full(seq.rgb(0).shape, np.nan, np.float32))
+    intro.reset()
+    assert intro.state is None
+
+
+def test_introspector_names_missing_files(tmp_path):
+    from introspect_jax.introspection.online import Introspector
+
+    with pytest.raises(FileNotFoundError, match="introspector"):
+        Introspector.load(tmp_path)
+
+
+def test_composed_eval_step_equals_its_parts(smoke_run):
+    from flax import serialization
+
+    from introspect_jax.data.formats import read_sequence
+    from introspect_jax.introspection.metrics import confidence_baseline
+    from introspect_jax.introspection.steps import make_eval_step, window_batch
+    from introspect_jax.introspection.targets import idepth_error
+    from introspect_jax.introspection.train import IntrospectionConfig
+    from introspect_jax.models import regressor as hinge
+    from introspect_jax.models.alexnet import TwoStackAlexNet
+    from introspect_jax.vo.mapping import DepthMap, project_map
+    from introspect_jax.vo.tracking import align
+
+    _, root, _, _ = smoke_run
+    run = root / "run"
+    cfg = IntrospectionConfig.from_json((run / "introspector.json").read_text())
+    blob = serialization.msgpack_restore((run / "introspector.msgpack").read_bytes())
+    params = {
+        "net": blob["net"],
+        "regressors": {s: hinge.from_state(v) for s, v in blob["regressors"].items()},
+    }
+    model = TwoStackAlexNet(cfg.model)
+    forward = IM.make_forward(model, 3, cfg.num_bins, cfg.data.flow_scale, cfg.normalisation)
+    seq = read_sequence(sorted((root / "forest").glob("seq_*"))[-1])
+    paths, _ = trajectory_library(cfg.data.library)
+    frames = [3, 6]
+    idep_ref = np.stack([D.inverse_to_depth(seq.stereo_depth(i - 1)) for i in frames])
+    var_ref = np.where(idep_ref > 0, 1e-3, 0.0).astype(np.float32)
+    reader = D.FrameReader(
+        [seq], run / "cache" / "flow_store", D.frame_refs([seq]), np.zeros((len(seq), 3)), cfg.data
+    )
+    batch = window_batch(seq, frames, 1, idep_ref, var_ref, [reader(i) for i in frames])
+    step = make_eval_step(forward, seq.K, paths, collision=cfg.data.collision)
+    out = jax.device_get(step(params, batch))
+    _, fc8 = forward(params["net"], batch, None, False)
+    want_score = np.asarray(hinge.predict(params["regressors"]["vo"], fc8))
+    np.testing.assert_allclose(out["score"], want_score, atol=1e-5)
+    for k in range(len(frames)):
+        res = align(
+            batch["image_ref"][k],
+            idep_ref[k],
+            batch["image_cur"][k],
+            seq.K,
+            idepth_var_ref=var_ref[k],
+        )
+        np.testing.assert_allclose(out["T_cur_ref"][k], np.asarray(res.T_cur_ref), atol=1e-4)
+        valid = idep_ref[k] > 0
+        cur = project_map(
+            DepthMap(
+                batch["image_ref"][k], idep_ref[k], var_ref[k], valid, valid.astype(np.float32)
+            ),
+            res.T_cur_ref,
+            seq.K,
+            batch["image_cur"][k],
+        )
+        lp = np.asarray(
+            label_depth(
+                D.inverse_to_depth(np.asarray(cur.idepth)), seq.K, paths, cfg=cfg.data.collision
+            )
+        )
+        ls = np.asarray(label_depth(batch["stereo_depth"][k], seq.K, paths, cfg=cfg.data.collision))
+        np.testing.assert_allclose(out["failure"][k], np.mean(lp != ls), atol=1e-6)
+        err, _ = idepth_error(cur.idepth, batch["stereo_depth"][k])
+        np.testing.assert_allclose(out["error"][k], np.asarray(err), rtol=1e-4)
+        np.testing.assert_allclose(
+            out["confidence"][k], np.asarray(confidence_baseline(cur.var, cur.valid)), rtol=1e-4
+        )
+    assert step._cache_size() == 1
