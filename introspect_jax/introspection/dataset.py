@@ -242,8 +242,13 @@ def build_targets(
                     [s.name for s in val] + [n for n in train_names if n not in done_train],
                 )
             )
+        settings = _target_settings(system, cfg)
         for fit_on, targets_for in plan:
-            todo = [n for n in targets_for if not _target_file(cache, system, n).is_file()]
+            todo = [
+                n
+                for n in targets_for
+                if not _cached(_target_file(cache, system, n), settings, fit_on)
+            ]
             if todo:
                 est = _estimator(system, cfg, fit_on, seqs, cache, progress=progress)
                 for name in tqdm(todo, desc=f"targets {system}", disable=not progress, leave=False):
@@ -257,6 +262,7 @@ def build_targets(
                         "sequence": name,
                         "fitted_on": fit_on,
                         "seconds_per_frame": res.seconds_per_frame,
+                        "settings": settings,
                     }
                     _save_targets(_target_file(cache, system, name), t, meta)
             for name in targets_for:
@@ -269,6 +275,30 @@ def build_targets(
                 t["seconds_per_frame"] = np.asarray(meta["seconds_per_frame"])
                 out[system][name] = t
     return out
+
+
+def _target_settings(system: str, cfg: IntrospectionDataConfig) -> dict[str, Any]:
+    """What a cached target file depends on (a file made with other settings is redone)."""
+    return json.loads(
+        json.dumps(
+            {
+                "estimator": getattr(cfg, system).to_dict(),
+                "collision": cfg.collision.to_dict(),
+                "library": cfg.library.to_dict(),
+                "min_pixels": cfg.min_pixels,
+            }
+        )
+    )
+
+
+def _cached(path: Path, settings: dict, fit_on) -> bool:
+    if not path.is_file():
+        return False
+    try:
+        _, meta = load_targets(path)
+    except ValueError:
+        return False  # unreadable (killed while writing): redo
+    return meta.get("settings") == settings and meta.get("fitted_on") == fit_on
 
 
 def _estimator(system, cfg, fit_on, seqs, cache: Path, *, progress: bool):
