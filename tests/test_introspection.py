@@ -199,7 +199,7 @@ def test_train_introspection_end_to_end(smoke_run):
         assert np.all((preds[s][:, 0] >= 0) & (preds[s][:, 0] <= 1))
     assert m["timing"]["introspection_total_s"] > 0
     png = cv2.imread(str(run / "efr.png"))
-    assert png is not None and png.shape[1] > 2 * png.shape[0]  # three panels side by side
+    assert png is not None and 1.5 < png.shape[1] / png.shape[0] < 2.2  # 2 rows x 3 panels
 
 
 def test_train_introspection_resumes_from_its_checkpoint_and_cache(smoke_run):

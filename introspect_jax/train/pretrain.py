@@ -154,6 +154,8 @@ def preset(name: str) -> PretrainConfig:
         workers=8,
         prefetch=4,
         extract=ExtractConfig(workers=4, batch_size=16),
+        # Without dataset paths: built-in clips at UCF-101's size, so the 227 crops fit.
+        builtin=BuiltinActionsConfig(frames=40, width=320, height=240),
     )
 
 

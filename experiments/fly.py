@@ -1,0 +1,63 @@
+"""Closed-loop flights with and without introspection: distance per intervention (paper §V-C).
+
+    python experiments/fly.py                                    # demo: about 20 CPU minutes
+    python experiments/fly.py --config smoke --workdir /tmp/fly  # seconds (untrained network)
+    python experiments/fly.py --config paper --introspection-run checkpoints/introspection/paper
+    python experiments/fly.py --set seeds=5 --set loop.threshold=0.7
+
+Flies the simulated MAV at 1.5 m/s through low- and high-density forests, several seeds each,
+under three perception conditions: the direct VO's map ("vo"), the same with the online
+introspector's alerts triggering the 3 s emergency maneuvers ("vo+introspection"), and exact
+depth ("exact", the upper bound). A safety pilot intervenes when a crash is 0.5 s away, resets
+the vehicle and the flight goes on. The introspector comes from train_introspection.py's run
+folder (--introspection-run, default checkpoints/introspection/demo). Writes flights.json (per
+condition: distance, interventions, alerts, distance per intervention with a 95 % interval),
+distance_per_intervention.png (Fig. 6), flight_map.png (Fig. 7a), alert_strips.png (Fig. 7c),
+intervention_strips.png and one file per flight under flights/ into --workdir (default
+checkpoints/fly/<config>); run it again to resume (finished flights are kept).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from introspect_jax.cli import add_config_args, default_workdir, resolve_config
+from introspect_jax.sim.experiment import FlyConfig, preset, run_flights, table
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_config_args(parser)
+    parser.add_argument(
+        "--introspection-run",
+        default=None,
+        help="train_introspection.py run folder (overrides the config's introspection_run)",
+    )
+    parser.add_argument("--workers", type=int, default=None, help="processes flying flights")
+    args = parser.parse_args(argv)
+    cfg = resolve_config(args, FlyConfig, preset)
+    if args.introspection_run is not None:
+        cfg = cfg.replace(introspection_run=args.introspection_run)
+    if args.workers is not None:
+        if args.workers < 1:
+            parser.error("--workers must be >= 1")
+        cfg = cfg.replace(workers=args.workers)
+    workdir = args.workdir or default_workdir("fly", args.preset)
+    t0 = time.perf_counter()
+    try:
+        summary = run_flights(cfg, workdir, progress=not args.no_progress)
+    except FileNotFoundError as e:
+        parser.error(str(e))
+    print(table(summary))
+    print(
+        f"wrote {workdir}/flights.json and the figures; {summary['flown_this_run']} flights "
+        f"flown in {time.perf_counter() - t0:.0f} s",
+        file=sys.stderr,
+    )
+    return summary
+
+
+if __name__ == "__main__":
+    main()

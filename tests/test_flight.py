@@ -1,0 +1,248 @@
+"""Closed-loop flight: the safety pilot, emergency maneuvers, determinism, the experiment script.
+
+Every flight here uses the smoke preset's loop (64x48 frames, a light renderer) so that the
+jitted renderer, VO step and planner compile once for the whole module.
+"""
+
+import importlib.util
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from introspect_jax import sim
+from introspect_jax.sim import experiment as E
+from introspect_jax.world.forest import Forest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+CFG = E.preset("smoke").loop
+
+
+def _forest(trees=(), radius=0.2) -> Forest:
+    """A forest of vertical trunks at ``trees`` [(x, y)], crowns high above, no bushes."""
+    n = len(trees)
+    f32 = lambda a, shape: np.asarray(a, np.float32).reshape(shape)
+    base = [(x, y, 0.0) for x, y in trees]
+    return Forest(
+        trunk_base=f32(base, (n, 3)),
+        trunk_axis=f32([(0.0, 0.0, 1.0)] * n, (n, 3)),
+        trunk_radius=f32([radius] * n, (n,)),
+        trunk_height=f32([9.0] * n, (n,)),
+        crown_center=f32([(x, y, 8.0) for x, y in trees], (n, 3)),
+        crown_axes=f32([(2.0, 2.0, 2.0)] * n, (n, 3)),
+        bush_center=np.zeros((0, 3), np.float32),
+        bush_axes=np.zeros((0, 3), np.float32),
+        tree_tint=np.ones((n, 3), np.float32),
+        bush_tint=np.zeros((0, 3), np.float32),
+        sun_dir=np.array([0.3, 0.2, 0.93], np.float32),
+    )
+
+
+def _world(trees=()) -> sim.World:
+    from introspect_jax.world.forest import ForestConfig
+
+    start = np.array([0.0, 0.0, CFG.altitude_m])
+    return sim.World(_forest(trees), ForestConfig.preset("summer"), start, 0.0, 0.0, "test", 0)
+
+
+class Blind:
+    """A perception that sees nothing: the planner flies straight at whatever is ahead."""
+
+    name = "blind"
+
+    def start(self, frame, stereo_fn):
+        return np.zeros_like(frame.depth), {"converged": True}
+
+    update = start
+
+
+# ----------------------------------------------------------------------------- the pilot
+
+
+def test_clearance_and_time_to_contact_against_a_trunk():
+    obs = sim.Obstacles(_forest([(3.0, 0.0)], radius=0.2))
+    p = np.array([0.0, 0.0, 1.8])
+    np.testing.assert_allclose(obs.clearances(p[None])[0, [0, 3]], [2.8, 1.8], atol=1e-6)
+    v = np.array([1.5, 0.0, 0.0])
+    # Contact when the 0.35 m sphere meets the trunk surface: at x = 3 - 0.2 - 0.35 = 2.45.
+    assert obs.time_to_contact(p, v, radius=0.35, horizon_s=0.5) is None
+    t, kind = obs.time_to_contact(p, v, radius=0.35, horizon_s=2.0, step_m=0.01)
+    assert kind == "trunk" and abs(t - 2.45 / 1.5) < 0.01
+    assert obs.time_to_contact(p, -v, radius=0.35, horizon_s=5.0) is None  # flying away
+    assert obs.time_to_contact(p, np.zeros(3), radius=0.35, horizon_s=0.5) is None  # hovering
+    t, kind = obs.time_to_contact(p, np.array([0, 0, -4.0]), radius=0.35, horizon_s=0.5)
+    assert kind == "ground" and abs(t - (1.8 - 0.35) / 4.0) < 0.03
+    # The crown (a sphere of radius 2 at 8 m): its clearance is exact.
+    np.testing.assert_allclose(obs.clearances(np.array([[3.0, 0.0, 4.0]]))[0, 1], 2.0, atol=1e-6)
+
+
+def test_safe_reset_flies_back_and_turns_to_free_space():
+    # A trunk dead ahead and one ahead-left: free space lies to the right (negative yaw).
+    obs = sim.Obstacles(_forest([(3.0, 0.0), (4.0, 1.2)], radius=0.25))
+    path = np.stack([np.linspace(0.0, 2.3, 24), np.zeros(24), np.full(24, 1.8)], -1)
+    pos, yaw = sim.safe_reset(
+        obs, path, goal_yaw=0.0, back_m=1.0, clearance_m=1.0, radius=0.6,
+        lookahead_m=5.0, max_turn_deg=90.0, step_deg=15.0,
+    )  # fmt: skip
+    assert pos[0] <= 2.3 - 1.0 + 1e-9 and obs.clearance(pos[None])[0] >= 1.0
+    assert yaw < 0.0
+    assert obs.free_distance(pos, yaw, radius=0.6, lookahead_m=5.0) == 5.0
+    assert obs.free_distance(pos, 0.0, radius=0.6, lookahead_m=5.0) < 5.0
+
+
+def test_intervention_is_counted_when_the_vehicle_is_driven_at_a_tree():
+    n = 90
+    rec = sim.fly_closed_loop(_world([(5.0, 0.0)]), CFG, "exact", perception=Blind(), num_frames=n)
+    assert rec.frames == n  # the flight went on after the intervention
+    assert len(rec.interventions) >= 1
+    first = rec.interventions[0]
+    assert first["kind"] == "trunk" and first["mode"] == "deliberative"
+    assert 0.0 <= first["ttc_s"] <= CFG.ttc_s
+    # Taken over before contact: the vehicle never came within its radius of the trunk.
+    radius = CFG.planner.collision.vehicle_radius
+    assert rec.clearance.min() >= radius
+    # Put back behind, clear of the tree, hovering; it flies on from there.
+    k = first["frame"] + 1
+    np.testing.assert_allclose(rec.position[k], first["reset_to"], atol=1e-3)
+    assert first["reset_to"][0] < first["position"][0] - CFG.reset_back_m + 1e-6
+    assert rec.clearance[k] >= CFG.reset_clearance_m
+    assert np.linalg.norm(rec.position[-1] - rec.position[k]) > 0.1
+    s = rec.summary()
+    assert s["interventions"] == len(rec.interventions) and s["distance_m"] > 2.0
+    # Without the tree the same blind flight needs no pilot.
+    free = sim.fly_closed_loop(_world(), CFG, "exact", perception=Blind(), num_frames=n)
+    assert free.interventions == [] and free.distance_m > 4.0
+
+
+# ----------------------------------------------------------------------------- emergency
+
+
+def test_emergency_maneuver_starts_above_the_threshold_and_lasts_3_s():
+    fps = CFG.fps
+    em = int(round(CFG.planner.control.emergency_duration * fps))  # 60 frames
+    assert em == 60
+    scores = {5: 0.5, 10: 0.9}  # 0.5 is not above the threshold 0.5
+
+    def score_fn(frame):
+        return scores.get(frame.index, 0.1)
+
+    cfg = CFG.replace(threshold=0.5)
+    n = 10 + em + 15
+    rec = sim.fly_closed_loop(
+        _world(), cfg, "vo+introspection", perception=sim.ExactDepth(), score_fn=score_fn,
+        num_frames=n,
+    )  # fmt: skip
+    mode = rec.mode
+    assert (mode[:10] == sim.DELIBERATIVE).all()
+    assert (mode[10 : 10 + em] == sim.EMERGENCY).all()
+    assert (mode[10 + em :] == sim.DELIBERATIVE).all()
+    assert [(a["frame"], a["acted"]) for a in rec.alerts] == [(10, True)]
+    assert rec.alerts[0]["maneuver"] == "up"  # an empty map: the first in the tie order
+    # A pure translation: the yaw is held, the vehicle brakes and moves in the image plane.
+    np.testing.assert_allclose(rec.yaw[10 : 10 + em + 1], rec.yaw[10], atol=1e-6)
+    v = np.diff(rec.position, axis=0) * fps
+    late = v[10 + 2 * em // 3 : 10 + em - 1]  # after braking and the return to the line
+    fwd = np.array([np.cos(rec.yaw[10]), np.sin(rec.yaw[10]), 0.0])
+    assert np.abs(late @ fwd).max() < 0.1
+    assert abs(np.median(np.linalg.norm(late, axis=-1)) - 0.5) < 0.1
+    assert late[:, 2].mean() > 0.4  # "up"
+    assert rec.summary()["emergency_fraction"] == pytest.approx(em / n)
+    # The same scores in the passive "vo" condition: alerts are logged, nothing acts on them.
+    passive = sim.fly_closed_loop(
+        _world(), cfg, "vo", perception=sim.ExactDepth(), score_fn=score_fn, num_frames=30
+    )
+    assert (passive.mode == sim.DELIBERATIVE).all()
+    assert [(a["frame"], a["acted"]) for a in passive.alerts] == [(10, False)]
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(ValueError, match="condition 'lidar'"):
+        sim.fly_closed_loop(_world(), CFG, "lidar")
+    with pytest.raises(ValueError, match="needs an introspector or score_fn"):
+        sim.fly_closed_loop(_world(), CFG, "vo+introspection")
+    with pytest.raises(ValueError, match="image_size"):
+        sim.fly_closed_loop(_world(), CFG.replace(image_size=(16, 8)), "exact")
+    with pytest.raises(ValueError, match="FlyConfig.densities"):
+        E.FlyConfig(densities=("jungle",))
+    with pytest.raises(FileNotFoundError, match="train_introspection.py"):
+        E.introspector_id("/nonexistent/run")
+
+
+# ----------------------------------------------------------------------------- determinism
+
+
+def test_closed_loop_is_deterministic_for_a_seed():
+    intro = E._introspector(E.UNTRAINED, "vo")
+    cfg = CFG  # threshold 0.45: the untrained network's scores sit around it
+    world = sim.make_world("high_density", 0, cfg)
+    runs = [
+        sim.fly_closed_loop(world, cfg, "vo+introspection", introspector=intro, num_frames=24)
+        for _ in range(2)
+    ]
+    a, b = runs
+    np.testing.assert_array_equal(a.position, b.position)
+    np.testing.assert_array_equal(a.score, b.score)
+    np.testing.assert_array_equal(a.mode, b.mode)
+    assert a.summary() == {**b.summary(), "wall_s": a.summary()["wall_s"],
+                           "ms_per_frame": a.summary()["ms_per_frame"]}  # fmt: skip
+    assert np.isfinite(a.score).all() and a.converged.any()
+    # Another seed: another forest and noise, another flight.
+    other = sim.make_world("high_density", 1, cfg)
+    c = sim.fly_closed_loop(other, cfg, "vo+introspection", introspector=intro, num_frames=24)
+    assert not np.array_equal(a.score, c.score)
+    w2 = sim.make_world("high_density", 0, cfg)
+    np.testing.assert_array_equal(w2.forest.trunk_base, world.forest.trunk_base)
+
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def test_poisson_interval_matches_the_chi_square_form():
+    from scipy.stats import chi2
+
+    for k in (0, 1, 3, 10, 40):
+        lo, hi = E.poisson_interval(k, 0.95)
+        ref_lo = 0.0 if k == 0 else chi2.ppf(0.025, 2 * k) / 2
+        np.testing.assert_allclose([lo, hi], [ref_lo, chi2.ppf(0.975, 2 * k + 2) / 2], rtol=1e-6)
+    d = E.distance_per_intervention(100.0, 4)
+    assert d["estimate"] == 25.0 and d["lo"] < 25.0 < d["hi"]
+    z = E.distance_per_intervention(100.0, 0)
+    assert z["estimate"] is None and z["hi"] is None
+    np.testing.assert_allclose(z["lo"], 100.0 / 3.6889, rtol=1e-4)
+    lo, hi = E.bootstrap_interval([10.0, 30.0, 20.0], [1, 1, 0], resamples=500)
+    assert lo is not None and lo <= 30.0 and (hi is None or hi >= 20.0)
+
+
+# ----------------------------------------------------------------------------- the script
+
+
+@pytest.mark.slow
+def test_fly_script_runs_end_to_end_and_resumes(tmp_path):
+    spec = importlib.util.spec_from_file_location("fly", ROOT / "experiments" / "fly.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    args = ["--config", "smoke", "--workdir", str(tmp_path), "--no-progress"]
+    summary = mod.main(args)
+    rows = summary["conditions"]
+    assert len(rows) == 6 and summary["flown_this_run"] == 6
+    assert {r["condition"] for r in rows} == set(sim.CONDITIONS)
+    for r in rows:
+        assert r["frames"] == CFG.num_frames and r["distance_m"] > 0.5
+        assert r["distance_per_intervention_m"]["lo"] > 0
+    intro = [r for r in rows if r["condition"] == "vo+introspection"]
+    assert sum(r["emergency_maneuvers"] for r in intro) >= 1
+    for name in ("flights.json", "config.json", "distance_per_intervention.png", "flight_map.png"):
+        assert (tmp_path / name).is_file(), name
+    assert (tmp_path / "alert_strips.png").is_file()
+    flight = json.loads((tmp_path / "flights" / "vo_introspection_high_density_s0.json").read_text())
+    assert len(flight["log"]["position"]) == CFG.num_frames
+    assert E.load_strips(tmp_path / "flights" / "vo_introspection_high_density_s0.json",
+                         "alert", 0)["frames"].dtype == np.uint8  # fmt: skip
+    # Run again: every flight is found finished; changing the loop re-flies what it changes.
+    again = mod.main(args)
+    assert again["flown_this_run"] == 0 and again["conditions"] == rows
+    stale = mod.main(
+        args + ["--set", "loop.ttc_s=0.4", "--set", 'conditions=["exact"]']
+    )  # fmt: skip
+    assert stale["flown_this_run"] == 2
