@@ -346,3 +346,43 @@ def test_composed_eval_step_equals_its_parts(smoke_run):
             out["confidence"][k], np.asarray(confidence_baseline(cur.var, cur.valid)), rtol=1e-4
         )
     assert step._cache_size() == 1
+
+
+def test_imagenet_and_temporal_weights_land_in_the_network(tmp_path):
+    from test_weights import _write_caffe_npy
+
+    from introspect_jax.introspection.train import make_init_fn, preset
+    from introspect_jax.models.alexnet import CONV_NAMES, AlexNetStack, TwoStackAlexNet
+
+    cfg = preset("smoke")
+    cfg = cfg.replace(model=cfg.model.replace(num_classes=9))
+    s, L = cfg.model.image_size, cfg.model.flow_length
+    rng = jax.random.PRNGKey(5)
+    rgb = AlexNetStack(cfg.model.spatial).init(rng, jnp.zeros((1, s, s, 3)))["params"]
+    rgb = jax.tree.map(np.asarray, rgb)
+    _write_caffe_npy(tmp_path / "w.npy", rgb, CONV_NAMES)
+    flow = jax.tree.map(
+        np.asarray,
+        AlexNetStack(cfg.model.temporal).init(rng, jnp.zeros((1, s, s, 2 * L)))["params"],
+    )
+    model = TwoStackAlexNet(cfg.model)
+    init = make_init_fn(cfg, model, imagenet_weights=str(tmp_path / "w.npy"), temporal=flow)
+    params = init(jax.random.PRNGKey(0))
+    for name in CONV_NAMES:
+        np.testing.assert_array_equal(params["net"]["spatial"][name]["kernel"], rgb[name]["kernel"])
+    np.testing.assert_array_equal(params["net"]["temporal"]["fc7"]["kernel"], flow["fc7"]["kernel"])
+
+
+def test_online_example_script(smoke_run):
+    import json
+
+    from test_experiments import _load
+
+    _, root, _, _ = smoke_run
+    out = _load("introspect_online").main(
+        ["--run", str(root / "run"), "--data-root", str(root / "forest"), "--no-progress"]
+    )
+    assert len(out["scores"]) == 10 and all(0 <= x <= 1 for x in out["scores"])
+    assert out["alerts"] == [i for i, x in enumerate(out["scores"]) if x > 0.5]
+    assert json.loads((root / "run" / "scores.json").read_text())["alerts"] == out["alerts"]
+    assert (root / "run" / "scores.png").is_file()
