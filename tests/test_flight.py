@@ -115,6 +115,49 @@ def test_intervention_is_counted_when_the_vehicle_is_driven_at_a_tree():
     assert free.interventions == [] and free.distance_m > 4.0
 
 
+def test_altitude_hold_adds_to_the_planner_and_is_the_planner_without_it():
+    import jax.numpy as jnp
+
+    from introspect_jax import planning as P
+    from introspect_jax.sim.flight import plan_with_altitude_hold
+
+    lib = P.load_library()
+    K = jnp.asarray(sim.FlightCamera(_forest(), _world().forest_cfg, (64, 48)).K, jnp.float32)
+    depth = np.zeros((48, 64), np.float32)
+    depth[20:30, 28:36] = 3.0  # an obstacle ahead
+    high = P.initial_state([0.0, 0.0, 3.3], 0.0, 1.5)
+    ref = P.plan(depth, K, high, lib)
+    same = plan_with_altitude_hold(depth, K, high, lib, 1.8, cfg=P.PlannerConfig(), hold=0.0)
+    np.testing.assert_array_equal(np.asarray(ref["cost"]), np.asarray(same["cost"]))
+    held = plan_with_altitude_hold(depth, K, high, lib, 1.8, cfg=P.PlannerConfig(), hold=0.5)
+    assert float(held["path_w"][-1, 2]) < 3.3 - 0.3  # it heads back down towards 1.8 m
+    assert not bool(held["collides"][held["best"]])
+
+
+def test_maneuver_choice_is_the_planners_rule_and_keeps_to_the_allowed_ones():
+    import jax.numpy as jnp
+
+    from introspect_jax import planning as P
+    from introspect_jax.sim.flight import choose_maneuver
+
+    K = jnp.asarray(sim.FlightCamera(_forest(), _world().forest_cfg, (64, 48)).K, jnp.float32)
+    depth = np.zeros((48, 64), np.float32)
+    depth[:, :24] = 1.2  # obstacles on the left
+    state = P.initial_state([0.0, 0.0, 1.8], 0.0, 1.5)
+    pts, valid = P.depth_to_obstacles(depth, K)
+    ref = int(P.choose_emergency(pts, valid, 1.8))
+    cfg = P.PlannerConfig()
+    idx, path = choose_maneuver(depth, K, state, pcfg=cfg, allowed=P.EMERGENCY_NAMES)
+    assert int(idx) == ref
+    assert np.allclose(np.asarray(path)[0], [0.0, 0.0, 1.8], atol=1e-5)
+    vertical = ("up", "down")
+    idx, path = choose_maneuver(depth, K, state, pcfg=cfg, allowed=vertical)
+    assert P.EMERGENCY_NAMES[int(idx)] == "up"  # down would end below 0.8 m
+    np.testing.assert_allclose(np.asarray(path)[-1], [0.0, 0.0, 3.3], atol=1e-5)
+    with pytest.raises(ValueError, match="maneuvers"):
+        sim.ClosedLoopConfig(maneuvers=("sideways",))
+
+
 # ----------------------------------------------------------------------------- emergency
 
 
@@ -148,6 +191,16 @@ def test_emergency_maneuver_starts_above_the_threshold_and_lasts_3_s():
     assert abs(np.median(np.linalg.norm(late, axis=-1)) - 0.5) < 0.1
     assert late[:, 2].mean() > 0.4  # "up"
     assert rec.summary()["emergency_fraction"] == pytest.approx(em / n)
+    # After a maneuver, alerts wait rearm_frames (the flow stack's length) before acting again.
+    scores.update({72: 0.9, 75: 0.9})
+    rearm = sim.fly_closed_loop(
+        _world(), cfg.replace(rearm_frames=5), "vo+introspection", perception=sim.ExactDepth(),
+        score_fn=score_fn, num_frames=n,
+    )  # fmt: skip
+    got = [(a["frame"], a["acted"], a["during"]) for a in rearm.alerts]
+    assert got == [(10, True, "deliberative"), (72, False, "rearm"), (75, True, "deliberative")]
+    assert (rearm.mode[70:75] == sim.DELIBERATIVE).all() and rearm.mode[75] == sim.EMERGENCY
+    del scores[72], scores[75]
     # The same scores in the passive "vo" condition: alerts are logged, nothing acts on them.
     passive = sim.fly_closed_loop(
         _world(), cfg, "vo", perception=sim.ExactDepth(), score_fn=score_fn, num_frames=30
@@ -184,8 +237,9 @@ def test_closed_loop_is_deterministic_for_a_seed():
     np.testing.assert_array_equal(a.position, b.position)
     np.testing.assert_array_equal(a.score, b.score)
     np.testing.assert_array_equal(a.mode, b.mode)
-    assert a.summary() == {**b.summary(), "wall_s": a.summary()["wall_s"],
-                           "ms_per_frame": a.summary()["ms_per_frame"]}  # fmt: skip
+    timing = ("wall_s", "ms_per_frame", "stage_ms_per_frame")
+    untimed = lambda r: {k: v for k, v in r.summary().items() if k not in timing}
+    assert untimed(a) == untimed(b) and a.interventions == b.interventions
     assert np.isfinite(a.score).all() and a.converged.any()
     # Another seed: another forest and noise, another flight.
     other = sim.make_world("high_density", 1, cfg)
@@ -210,6 +264,12 @@ def test_poisson_interval_matches_the_chi_square_form():
     z = E.distance_per_intervention(100.0, 0)
     assert z["estimate"] is None and z["hi"] is None
     np.testing.assert_allclose(z["lo"], 100.0 / 3.6889, rtol=1e-4)
+    from sklearn.metrics import roc_auc_score
+
+    rng = np.random.default_rng(0)
+    x, y = rng.integers(0, 5, 200).astype(float), rng.random(200) < 0.3
+    np.testing.assert_allclose(E.auroc(x, y), roc_auc_score(y, x), rtol=1e-12)
+    assert E.auroc(x, np.zeros(200, bool)) is None
     lo, hi = E.bootstrap_interval([10.0, 30.0, 20.0], [1, 1, 0], resamples=500)
     assert lo is not None and lo <= 30.0 and (hi is None or hi >= 20.0)
 
@@ -235,7 +295,9 @@ def test_fly_script_runs_end_to_end_and_resumes(tmp_path):
     for name in ("flights.json", "config.json", "distance_per_intervention.png", "flight_map.png"):
         assert (tmp_path / name).is_file(), name
     assert (tmp_path / "alert_strips.png").is_file()
-    flight = json.loads((tmp_path / "flights" / "vo_introspection_high_density_s0.json").read_text())
+    flight = json.loads(
+        (tmp_path / "flights" / "vo_introspection_high_density_s0.json").read_text()
+    )
     assert len(flight["log"]["position"]) == CFG.num_frames
     assert E.load_strips(tmp_path / "flights" / "vo_introspection_high_density_s0.json",
                          "alert", 0)["frames"].dtype == np.uint8  # fmt: skip

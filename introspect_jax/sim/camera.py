@@ -202,7 +202,9 @@ class FlightCamera:
         T_r = stereo_poses(frame.T_w_c, b)
         rad, dep = self._view(T_r)
         vel_r = frame.vel_c + np.cross(frame.omega_c, np.array([b, 0.0, 0.0]))
-        return self._display(rad, dep, self._last["gain"], frame.omega_c, vel_r, 2 * frame.index + 1)
+        return self._display(
+            rad, dep, self._last["gain"], frame.omega_c, vel_r, 2 * frame.index + 1
+        )
 
     def stereo_depth(self, frame: Frame) -> np.ndarray:
         """SGBM depth float32 (H, W) metres (0 invalid) of ``frame`` and its right view (of the

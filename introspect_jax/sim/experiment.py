@@ -59,13 +59,13 @@ class FlyConfig(Config):
     """The whole experiment: which flights, with which introspector, how many processes."""
 
     # One flight's loop (camera, perception, planner, pilot).
-    loop: ClosedLoopConfig = ClosedLoopConfig()
+    loop: ClosedLoopConfig = ClosedLoopConfig(duration_s=45.0)
     # Forest presets flown (the paper: low and high clutter density).
     densities: tuple[str, ...] = ("low_density", "high_density")
     # Perception conditions (subset of CONDITIONS).
     conditions: tuple[str, ...] = CONDITIONS
     # Flights per (density, condition): seeds base_seed .. base_seed + seeds - 1.
-    seeds: int = 3
+    seeds: int = 4
     base_seed: int = 0
     # The trained introspection run (train_introspection.py's folder); "" = an untrained
     # random-weight network of the smoke introspection preset (tests only: its alerts mean
@@ -111,7 +111,9 @@ def preset(name: str) -> FlyConfig:
         )
         return FlyConfig(loop=loop, seeds=1, introspection_run=UNTRAINED, workers=1)
     if name == "demo":
-        return FlyConfig(loop=ClosedLoopConfig(duration_s=50.0), seeds=3, workers=2)
+        # 4 seeds x 45 s x 2 densities x 3 conditions = 21600 frames (about 270 m of flight
+        # per condition); 100 ms per VO frame, 23 ms per exact frame on one core.
+        return FlyConfig(loop=ClosedLoopConfig(duration_s=45.0), seeds=4, workers=2)
     return FlyConfig(
         loop=ClosedLoopConfig(image_size=(320, 240), duration_s=300.0),
         seeds=10,
@@ -202,11 +204,11 @@ def bootstrap_interval(
 # Introspectors.
 
 
-def untrained_introspector(seed: int = 0):
-    """An :class:`~introspect_jax.introspection.online.Introspector` with random weights of
-    the ``smoke`` introspection preset (67x67 input, L = 4, 80x60 flow): for tests of the loop,
-    not for results. The regressors are random (``w ~ N(0, 1/d)``, ``b = 0.5``, scores clipped
-    to [0, 1]), so the scores vary from frame to frame."""
+def untrained_introspector(seed: int = 0, preset_name: str = "smoke"):
+    """An :class:`~introspect_jax.introspection.online.Introspector` with random weights of an
+    introspection preset (``smoke``: 67x67 input, L = 4, 80x60 flow): for tests and timings of
+    the loop, not for results. The regressors are random (``w ~ N(0, 1/d)``, ``b = 0.5``,
+    scores clipped to [0, 1]), so the scores vary from frame to frame."""
     import jax
     import jax.numpy as jnp
 
@@ -215,7 +217,7 @@ def untrained_introspector(seed: int = 0):
     from introspect_jax.models import regressor as hinge
     from introspect_jax.models.alexnet import TwoStackAlexNet
 
-    cfg = intro_preset("smoke")
+    cfg = intro_preset(preset_name)
     cfg = cfg.replace(model=cfg.model.replace(num_classes=len(cfg.data.systems) * cfg.num_bins))
     S, L = cfg.model.image_size, cfg.model.flow_length
     model = TwoStackAlexNet(cfg.model)
@@ -331,7 +333,9 @@ def _fly_task(task: dict) -> dict:
     cfg = FlyConfig.from_json(task["config"])
     cond, dens, seed = task["condition"], task["density"], task["seed"]
     world = make_world(dens, seed, cfg.loop)
-    intro = _introspector(cfg.introspection_run, cfg.system) if _uses_introspector(cfg, cond) else None
+    intro = (
+        _introspector(cfg.introspection_run, cfg.system) if _uses_introspector(cfg, cond) else None
+    )
     pos = task.get("position")
     rec = fly_closed_loop(
         world,
@@ -461,6 +465,43 @@ def _flights(cfg: FlyConfig, root: Path) -> dict[tuple[str, str], list[dict]]:
     return out
 
 
+def auroc(scores: np.ndarray, labels: np.ndarray) -> float | None:
+    """Area under the ROC curve of ``scores`` (N,) for bool ``labels`` (N,) (Mann-Whitney, ties
+    counted half); None without both classes."""
+    s = np.asarray(scores, np.float64)
+    y = np.asarray(labels, bool)
+    pos, neg = s[y], s[~y]
+    if pos.size == 0 or neg.size == 0:
+        return None
+    order = np.argsort(np.concatenate([pos, neg]), kind="stable")
+    ranks = np.empty(order.size)
+    allv = np.concatenate([pos, neg])[order]
+    # Average ranks over ties.
+    _, first, counts = np.unique(allv, return_index=True, return_counts=True)
+    avg = first + (counts - 1) / 2.0 + 1.0
+    ranks[order] = np.repeat(avg, counts)
+    return float((ranks[: pos.size].sum() - pos.size * (pos.size + 1) / 2) / (pos.size * neg.size))
+
+
+def _score_before_failure(flights: list[dict], lead_s: float, fps: float):
+    """Frame scores of the deliberative frames, and whether an intervention follows within
+    ``lead_s`` (the frames a perfect failure predictor would flag)."""
+    scores, labels = [], []
+    w = int(round(lead_s * fps))
+    for f in flights:
+        sc = np.asarray([np.nan if x is None else x for x in f["log"]["score"]], np.float64)
+        mode = np.asarray(f["log"]["mode"])
+        lab = np.zeros(sc.size, bool)
+        for i in f["interventions"]:
+            lab[max(0, i["frame"] - w + 1) : i["frame"] + 1] = True
+        ok = np.isfinite(sc) & (mode != EMERGENCY)
+        scores.append(sc[ok])
+        labels.append(lab[ok])
+    if not scores:
+        return np.zeros(0), np.zeros(0, bool)
+    return np.concatenate(scores), np.concatenate(labels)
+
+
 def summarise(cfg: FlyConfig, root: str | os.PathLike) -> dict[str, Any]:
     """Per (density, condition) totals, distance per intervention and its intervals, and what
     the alerts and interventions looked like (``flights.json``)."""
@@ -484,6 +525,8 @@ def summarise(cfg: FlyConfig, root: str | os.PathLike) -> dict[str, Any]:
             kinds[i["kind"]] = kinds.get(i["kind"], 0) + 1
         scored = sum(x["scored_frames"] for x in s)
         onsets = sum(x["alert_onsets"] for x in s)
+        sc, lab = _score_before_failure(flights, cfg.loop.lead_s, cfg.loop.fps)
+        roc = auroc(sc, lab) if scored else None
         rows.append(
             {
                 "density": dens,
@@ -507,6 +550,17 @@ def summarise(cfg: FlyConfig, root: str | os.PathLike) -> dict[str, Any]:
                 "interventions_alerted_before": int(sum(x["interventions_alerted"] for x in s))
                 if scored
                 else None,
+                # Chance level of the line above: frames with an alert in the 2 s up to them.
+                "alert_window_fraction": round(
+                    sum((x["alert_window_fraction"] or 0.0) * x["frames"] for x in s)
+                    / max(frames, 1),
+                    4,
+                )
+                if scored
+                else None,
+                # Does the score rank the frames in the 2 s before an intervention above the
+                # others (deliberative frames; 0.5 = chance)?
+                "score_auroc_before_intervention": None if roc is None else round(roc, 3),
                 "intervention_kinds": kinds,
                 "interventions_in_emergency": int(sum(i["mode"] == "emergency" for i in ints)),
                 "interventions_with_vo_loss_1s": int(sum(i["lost_frames_1s"] > 0 for i in ints)),
@@ -541,12 +595,17 @@ def _fmt(x: float | None) -> str:
     return "inf" if x is None else f"{x:.1f}"
 
 
+def _fmt3(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
 def table(summary: dict[str, Any]) -> str:
     """A markdown table of ``flights.json``."""
     head = (
         "| density | condition | flights | distance (m) | interventions | m / intervention "
         "(95% Poisson) | bootstrap | alerts / 100 m | time in emergency | interventions "
-        "alerted in the 2 s before |\n|---|---|--:|--:|--:|--:|--:|--:|--:|--:|\n"
+        "alerted in the 2 s before (chance) | score AUROC, 2 s before interventions |\n"
+        "|---|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|\n"
     )
     lines = []
     for r in summary["conditions"]:
@@ -554,14 +613,16 @@ def table(summary: dict[str, Any]) -> str:
         est = f">= {d['lo']:.1f}" if d["estimate"] is None else f"{d['estimate']:.1f}"
         b = r["bootstrap_interval_m"]
         al = r["interventions_alerted_before"]
-        alerted = "-" if al is None else f"{al} / {r['interventions']}"
+        alerted = (
+            "-" if al is None else f"{al} / {r['interventions']} ({r['alert_window_fraction']:.0%})"
+        )
         lines.append(
             f"| {r['density']} | {r['condition']} | {r['flights']} | {r['distance_m']:.1f} | "
             f"{r['interventions']} | {est} [{_fmt(d['lo'])}, {_fmt(d['hi'])}] | "
             f"[{_fmt(b[0])}, {_fmt(b[1])}] | "
             f"{'-' if r['alerts_per_100m'] is None else r['alerts_per_100m']} | "
             f"{100 * r['emergency_time_fraction']:.0f} % | "
-            f"{alerted} |"
+            f"{alerted} | {_fmt3(r['score_auroc_before_intervention'])} |"
         )
     return head + "\n".join(lines)
 
@@ -610,12 +671,24 @@ def plot_distance_per_intervention(summary: dict[str, Any], path: Path) -> None:
                 hi = dpi["hi"] if dpi["hi"] is not None else h
                 ax.errorbar(j, h, yerr=[[h - dpi["lo"]], [hi - h]], color="k", capsize=4)
             label = f"{h:.0f} m\n{r['interventions']} int." if not zero else f"none in\n{h:.0f} m"
-            ax.annotate(label, (j, h), ha="center", va="bottom", fontsize=8,
-                        xytext=(0, 3), textcoords="offset points")
+            ax.annotate(
+                label,
+                (j, h),
+                ha="center",
+                va="bottom",
+                fontsize=8,
+                xytext=(0, 3),
+                textcoords="offset points",
+            )
         ax.set_xticks(range(len(sub)), [r["condition"] for r in sub], fontsize=9)
         ax.set_title(d.replace("_", " "))
         ax.set_ylabel("distance per intervention [m]")
-        ax.margins(y=0.2)
+        ax.set_yscale("log")
+        top = max(
+            [r["distance_m"] for r in sub]
+            + [r["distance_per_intervention_m"]["hi"] or 0.0 for r in sub]
+        )
+        ax.set_ylim(1.0, max(10.0, top) * 3.0)
     fig.suptitle("average distance flown per intervention (95% Poisson interval)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -627,7 +700,9 @@ def _pick_map(cfg: FlyConfig, flights) -> tuple[str, int] | None:
     flight alerted the most (else the first)."""
     dens = cfg.densities[-1]
     best, best_n = None, -1
-    for f in flights.get((dens, "vo+introspection"), []) or flights.get((dens, cfg.conditions[0]), []):
+    for f in flights.get((dens, "vo+introspection"), []) or flights.get(
+        (dens, cfg.conditions[0]), []
+    ):
         n = f["summary"]["alert_onsets"]
         if n > best_n:
             best, best_n = f["identity"]["seed"], n
@@ -645,16 +720,23 @@ def plot_flight_map(cfg: FlyConfig, flights, path: Path) -> None:
         return
     dens, seed = pick
     world = make_world(dens, seed, cfg.loop)
-    conds = [c for c in cfg.conditions if any(f["identity"]["seed"] == seed for f in flights[(dens, c)])]
+    conds = [
+        c for c in cfg.conditions if any(f["identity"]["seed"] == seed for f in flights[(dens, c)])
+    ]
     fig, axes = plt.subplots(len(conds), 1, figsize=(14, 3.2 * len(conds)), squeeze=False)
     f0 = world.forest
+    runs = {c: next(f for f in flights[(dens, c)] if f["identity"]["seed"] == seed) for c in conds}
+    allpos = np.concatenate([np.asarray(f["log"]["position"])[:, :2] for f in runs.values()])
+    lo, hi = allpos.min(0) - 4.0, allpos.max(0) + 4.0  # one extent for every panel
     alt = cfg.loop.altitude_m
-    ax_xy = f0.trunk_base[:, :2] + f0.trunk_axis[:, :2] * (alt / np.maximum(f0.trunk_axis[:, 2], 1e-3))[:, None]
+    ax_xy = (
+        f0.trunk_base[:, :2]
+        + f0.trunk_axis[:, :2] * (alt / np.maximum(f0.trunk_axis[:, 2], 1e-3))[:, None]
+    )
     for ax, cond in zip(axes[:, 0], conds, strict=True):
-        fl = next(f for f in flights[(dens, cond)] if f["identity"]["seed"] == seed)
+        fl = runs[cond]
         pos = np.asarray(fl["log"]["position"])
         mode = np.asarray(fl["log"]["mode"])
-        lo, hi = pos[:, :2].min(0) - 4.0, pos[:, :2].max(0) + 4.0
         keep = np.all((ax_xy > lo) & (ax_xy < hi), axis=1)
         for (x, y), r in zip(ax_xy[keep], f0.trunk_radius[keep], strict=True):
             ax.add_patch(plt.Circle((x, y), r, color="saddlebrown"))
@@ -674,8 +756,13 @@ def plot_flight_map(cfg: FlyConfig, flights, path: Path) -> None:
             ax.plot(*a["position"][:2], "*", color="blue", ms=9, mec="navy")
         for i in fl["interventions"]:
             ax.plot(*i["position"][:2], "x", color="red", ms=9, mew=2)
-            ax.plot([i["position"][0], i["reset_to"][0]], [i["position"][1], i["reset_to"][1]],
-                    "--", color="red", lw=0.8)
+            ax.plot(
+                [i["position"][0], i["reset_to"][0]],
+                [i["position"][1], i["reset_to"][1]],
+                "--",
+                color="red",
+                lw=0.8,
+            )
         s = fl["summary"]
         ax.set_title(
             f"{cond}: {s['distance_m']:.0f} m, {s['interventions']} interventions, "
@@ -698,16 +785,36 @@ def plot_strips(flights, kind: str, path: Path, max_rows: int = 4) -> None:
     one row per event from different flights, with each frame's score."""
     import matplotlib.pyplot as plt
 
-    order = ("vo+introspection", "vo", "exact") if kind == "alert" else ("vo", "vo+introspection", "exact")
+    if kind == "alert":  # the alerts that acted; the passive ones only if there are none
+        order = (
+            ("vo+introspection",)
+            if any(
+                f["strips"].get(kind)
+                for (_, c), fl in flights.items()
+                if c == "vo+introspection"
+                for f in fl
+            )
+            else ("vo",)
+        )
+    else:
+        order = ("vo", "vo+introspection", "exact")
     events = []
     for cond in order:
-        for (dens, c), fl in sorted(flights.items(), key=lambda kv: kv[0][0], reverse=True):
+        for (_dens, c), fl in sorted(flights.items(), key=lambda kv: kv[0][0], reverse=True):
             if c != cond:
                 continue
             for f in fl:
                 if f["strips"].get(kind):
                     events.append((f, 0))
-    rows = events[:max_rows]  # the first event of each flight, in that order
+    # The first event of each flight, in that order; an event seen in another condition's
+    # flight (the flights of one forest are the same until they diverge) only once.
+    rows, seen = [], set()
+    for f, j in events:
+        idn = f["identity"]
+        key = (idn["density"], idn["seed"], f["strips"][kind][j])
+        if key not in seen and len(rows) < max_rows:
+            seen.add(key)
+            rows.append((f, j))
     if not rows:
         return
     strips = [load_strips(f["path"], kind, j) for f, j in rows]
@@ -723,17 +830,24 @@ def plot_strips(flights, kind: str, path: Path, max_rows: int = 4) -> None:
                 continue
             ax.imshow(s["frames"][c])
             sc = s["scores"][c]
-            dt = (int(s["indices"][c]) - ev) / f["summary"]["frames"] * f["summary"]["seconds_simulated"]
-            ax.set_title(f"t{dt:+.2f}s" + ("" if not np.isfinite(sc) else f"  score {sc:.2f}"), fontsize=7)
+            dt = (
+                (int(s["indices"][c]) - ev)
+                / f["summary"]["frames"]
+                * f["summary"]["seconds_simulated"]
+            )
+            ax.set_title(
+                f"t{dt:+.2f}s" + ("" if not np.isfinite(sc) else f"  score {sc:.2f}"), fontsize=7
+            )
         idn = f["identity"]
         what = (
-            f"{idn['condition']}, {idn['density'].replace('_', ' ')} s{idn['seed']}, frame {ev}"
+            f"{idn['condition']}\n{idn['density'].replace('_', ' ')} s{idn['seed']}, frame {ev}"
             + (f", {info.get('kind')}" if kind == "intervention" else "")
             + f"\noverexp. {info.get('overexposed', info.get('overexposed_max_1s', 0)):.2f}, "
             f"yaw {info.get('yaw_rate_dps', info.get('yaw_rate_dps_1s', 0)):.0f} deg/s"
         )
-        axes[r, 0].text(-0.05, 0.5, what, transform=axes[r, 0].transAxes, ha="right",
-                        va="center", fontsize=7)
+        axes[r, 0].text(
+            -0.05, 0.5, what, transform=axes[r, 0].transAxes, ha="right", va="center", fontsize=7
+        )
     title = "frames around alerts" if kind == "alert" else "frames before interventions"
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()

@@ -17,12 +17,18 @@ trained on), :func:`fly_closed_loop` runs:
    :data:`~introspect_jax.planning.control.EMERGENCY_NAMES` by clearance in the *current map*
    (:func:`~introspect_jax.planning.control.choose_emergency`), flown at 0.5 m/s for N = 3 s
    (``emergency_duration * fps`` frames, yaw held) by the same pure pursuit + PD controller;
-   alerts during it are logged but do not extend it; then deliberative planning resumes (and
-   a frame that still alerts starts the next maneuver). In ``"vo"`` the introspector, when
+   alerts during it are logged but do not extend it; then deliberative planning resumes, and
+   alerts start maneuvers again once the introspector's flow stack (L frames) no longer holds
+   the maneuver's own sideways motion (``rearm_frames``; measured: without it, a maneuver's
+   motion raised the score above 0.5 in 40 % of its frames, against 0 % in deliberative
+   flight, so maneuvers chained); likewise for the first L frames after the introspector's
+   (re)start (its flow stack is zeros at frame 0, and frame 0 scored 0.63 in a test flight).
+   In ``"vo"`` the introspector, when
    given, only scores (passively: the same vehicle, nothing acts on the score), so one can see
    whether its alerts precede the failures;
-4. **planning**: receding horizon over the 78-trajectory library on the map
-   (:func:`~introspect_jax.planning.receding.plan`), every frame;
+4. **planning**: receding horizon over the 78-trajectory library on the map, every frame
+   (:func:`~introspect_jax.planning.receding.plan`'s costs, plus an altitude-hold cost towards
+   ``altitude_m``: :func:`plan_with_altitude_hold`);
 5. **control**: one pure pursuit + PD step (:func:`~introspect_jax.planning.control.control_step`)
    of the point-mass vehicle model (1.5 m/s cruise, acceleration and yaw-rate limits);
 6. **safety pilot** (:mod:`introspect_jax.sim.hazard`): if, with its new velocity, the vehicle
@@ -60,18 +66,19 @@ import numpy as np
 import tqdm
 
 from introspect_jax.configs import Config
-from introspect_jax.planning.collision import depth_to_obstacles
+from introspect_jax.planning.collision import clearance, depth_to_obstacles, evaluate_depth
 from introspect_jax.planning.control import (
     EMERGENCY_NAMES,
     ControlConfig,
     MAVState,
     body_to_world,
+    camera_rotation,
     choose_emergency,
     control_step,
     emergency_paths,
 )
-from introspect_jax.planning.receding import PlannerConfig, load_library, plan
-from introspect_jax.sim.camera import Frame, FlightCamera
+from introspect_jax.planning.receding import Library, PlannerConfig, load_library
+from introspect_jax.sim.camera import FlightCamera, Frame
 from introspect_jax.sim.hazard import Obstacles, safe_reset
 from introspect_jax.sim.perception import ExactDepth, IncrementalVO, MapSource
 from introspect_jax.vo.pipeline import VOConfig
@@ -105,6 +112,10 @@ class ClosedLoopConfig(Config):
     # Planner: library, collision checking and costs, control (speed 1.5 m/s, emergency
     # maneuvers: 0.5 m/s for 3 s), altitude limits. ``goal_yaw`` is set by the world.
     planner: PlannerConfig = PlannerConfig()
+    # Altitude hold: cost per metre of a path's mean height error to altitude_m, added to the
+    # planner's (0 = ``receding.plan`` exactly). Without it the height drifts after every
+    # climb and "up" maneuvers, and at the ceiling only sideways maneuvers are left.
+    altitude_hold: float = 0.5
     # Renderer, camera effects and SGBM stereo (as the simulated dataset's).
     render: RenderConfig = RenderConfig()
     effects: EffectsConfig = EffectsConfig()
@@ -113,6 +124,14 @@ class ClosedLoopConfig(Config):
     vo: VOConfig = VOConfig(progress=False)
     # Alert threshold on the introspector's score; None: the introspector's (the paper's 0.5).
     threshold: float | None = None
+    # The emergency maneuvers the vehicle may choose from (subset of EMERGENCY_NAMES; the
+    # paper's design: all 8 directions of the image plane).
+    maneuvers: tuple[str, ...] = EMERGENCY_NAMES
+    # Frames after a maneuver, and after the introspector's (re)start, during which alerts do
+    # not start a maneuver (they are logged): the flow stack still holds the maneuver's own
+    # motion, or is not yet filled (zeros at frame 0). None: the introspector's flow length L
+    # (0 with a score function).
+    rearm_frames: int | None = None
     # Safety pilot: intervene when contact is predicted within ttc_s seconds along the current
     # velocity (tested every ttc_step_m metres); the vehicle is a sphere of the planner's
     # ``collision.vehicle_radius``.
@@ -146,6 +165,11 @@ class ClosedLoopConfig(Config):
             raise ValueError("ClosedLoopConfig.strip_offsets must be non-empty and increasing")
         if self.threshold is not None and not np.isfinite(self.threshold):
             raise ValueError("ClosedLoopConfig.threshold must be finite or None")
+        bad = [m for m in self.maneuvers if m not in EMERGENCY_NAMES]
+        if bad or not self.maneuvers:
+            raise ValueError(
+                f"ClosedLoopConfig.maneuvers: unknown {bad}; choose from {EMERGENCY_NAMES}"
+            )
 
     @property
     def num_frames(self) -> int:
@@ -197,12 +221,56 @@ def _controller(dt: float, ccfg: ControlConfig):
     return jax.jit(functools.partial(control_step, dt=dt, cfg=ccfg))
 
 
-@functools.partial(jax.jit, static_argnames=("pcfg",))
-def _choose_emergency(depth, K, state: MAVState, *, pcfg: PlannerConfig):
-    """Index of the emergency maneuver and its world path (S, 3) from the current map."""
+@functools.partial(jax.jit, static_argnames=("cfg", "hold"))
+def plan_with_altitude_hold(
+    depth, K, state: MAVState, lib: Library, altitude, *, cfg: PlannerConfig, hold: float
+):
+    """:func:`~introspect_jax.planning.receding.plan` with an extra cost ``hold * mean |z -
+    altitude|`` per path (z: the path samples' heights, metres); ``hold = 0`` is ``plan``.
+
+    Args:
+      depth: float32 (H, W) metres, 0 unknown. K: (3, 3). state: :class:`MAVState`.
+      lib: the :class:`~introspect_jax.planning.receding.Library`. altitude: target height, m.
+    Returns:
+      the dict of ``plan``: ``collides`` (T,), ``clearance`` (T,), ``cost`` (T,), ``best``,
+      ``path_w`` float32 (S, 3).
+    """
+    R = camera_rotation(state.yaw)
+    goal_w = jnp.stack([jnp.cos(cfg.goal_yaw), jnp.sin(cfg.goal_yaw), 0.0])
+    goal_c = R.T @ goal_w
+    alt = state.position[2] - lib.paths[..., 1]  # camera y is down
+    c = cfg.control
+    out_of_range = jnp.any((alt < c.min_altitude) | (alt > c.max_altitude), axis=-1)
+    extra = cfg.w_altitude * out_of_range.astype(jnp.float32)
+    if hold:
+        extra = extra + hold * jnp.mean(jnp.abs(alt - altitude), axis=-1)
+    res = evaluate_depth(depth, K, lib.paths, goal_c, lib.smooth, extra, cfg=cfg.collision)
+    res["path_w"] = body_to_world(lib.paths[res["best"]], state)
+    return res
+
+
+@functools.partial(jax.jit, static_argnames=("pcfg", "allowed"))
+def choose_maneuver(depth, K, state: MAVState, *, pcfg: PlannerConfig, allowed: tuple[str, ...]):
+    """The emergency maneuver from the current map: ``(index into EMERGENCY_NAMES, its world
+    path float32 (S, 3))``.
+
+    With every maneuver allowed this is :func:`~introspect_jax.planning.control.choose_emergency`
+    on the map's obstacle points (``depth_to_obstacles``); otherwise the same rule (most
+    clearance among those keeping the height in range, ties in the names' order) over the
+    ``allowed`` ones only.
+    """
     pts, valid = depth_to_obstacles(depth, K, pcfg.collision)
-    idx = choose_emergency(pts, valid, state.position[2], pcfg.control)
-    paths = jnp.asarray(emergency_paths(pcfg.control), jnp.float32)
+    c = pcfg.control
+    paths = jnp.asarray(emergency_paths(c), jnp.float32)
+    if set(allowed) == set(EMERGENCY_NAMES):
+        idx = choose_emergency(pts, valid, state.position[2], c)
+    else:
+        mask = jnp.asarray([n in allowed for n in EMERGENCY_NAMES])
+        clear = jnp.minimum(clearance(paths, pts, valid), 1e3)
+        end_alt = state.position[2] - paths[:, -1, 1]  # camera y is down
+        ok = (end_alt >= c.min_altitude) & (end_alt <= c.max_altitude)
+        score = jnp.where(ok, clear, -1.0 + clear * 1e-3)
+        idx = jnp.argmax(jnp.where(mask, score, -jnp.inf)).astype(jnp.int32)
     return idx, body_to_world(paths[idx], state)
 
 
@@ -246,6 +314,10 @@ class FlightRecord:
       strips: ``{"alert": [...], "intervention": [...]}``, each a dict with ``frames`` uint8
         (k, H, W, 3), ``indices`` (k,), ``scores`` (k,), ``frame`` (the event's frame).
       seconds: wall-clock time of the flight.
+      lead_s: the window of "alerted before an intervention", seconds.
+      stage_seconds: wall-clock seconds spent per stage over the flight: ``render`` (frame and
+        effects, and the right view when stereo is needed), ``perception``, ``introspection``,
+        ``planning`` (planner or maneuver choice, control step), ``pilot``.
     """
 
     condition: str
@@ -266,6 +338,8 @@ class FlightRecord:
     alerts: list[dict]
     strips: dict[str, list[dict]]
     seconds: float
+    stage_seconds: dict[str, float] = dataclasses.field(default_factory=dict)
+    lead_s: float = 2.0
 
     @property
     def frames(self) -> int:
@@ -276,6 +350,11 @@ class FlightRecord:
         n = self.frames
         scored = np.isfinite(self.score)
         alerted = [i for i in self.interventions if i.get("alerted")]
+        # Chance level of "alerted before": the fraction of frames with an alert in the lead_s
+        # up to them (an intervention at a random frame would be "alerted" this often).
+        above = np.where(scored, self.score > self.threshold, False).astype(float)
+        w = max(1, int(round(self.lead_s * self.fps)))
+        window = np.convolve(above, np.ones(w), mode="full")[:n] > 0 if n else above
         return {
             "condition": self.condition,
             "frames": n,
@@ -289,10 +368,14 @@ class FlightRecord:
             "emergency_maneuvers": int(sum(a["acted"] for a in self.alerts)),
             "emergency_fraction": float(np.mean(self.mode == EMERGENCY)) if n else 0.0,
             "interventions_alerted": len(alerted),
+            "alert_window_fraction": round(float(np.mean(window)), 4) if scored.any() else None,
             "vo_lost_frames": int(np.sum(~self.converged)),
             "mean_map_fraction": float(np.mean(self.map_fraction)) if n else 0.0,
             "wall_s": round(self.seconds, 2),
             "ms_per_frame": round(1e3 * self.seconds / max(n, 1), 2),
+            "stage_ms_per_frame": {
+                k: round(1e3 * v / max(n, 1), 2) for k, v in self.stage_seconds.items()
+            },
         }
 
     def log(self) -> dict[str, list]:
@@ -371,7 +454,7 @@ def fly_closed_loop(
         raise ValueError(f"fly_closed_loop: condition {condition!r} not in {CONDITIONS}")
     act = condition == "vo+introspection"
     if condition == "exact":
-        introspector = None if score_fn is None else introspector
+        introspector = None  # nothing to introspect (a score_fn is still logged)
     if act and introspector is None and score_fn is None:
         raise ValueError('fly_closed_loop: "vo+introspection" needs an introspector or score_fn')
     seed = world.seed if seed is None else int(seed)
@@ -382,6 +465,9 @@ def fly_closed_loop(
     if threshold is None:
         threshold = float(introspector.threshold) if introspector is not None else 0.5
     scoring = score_fn is not None or introspector is not None
+    rearm = cfg.rearm_frames
+    if rearm is None:
+        rearm = int(introspector.config.model.flow_length) if introspector is not None else 0
 
     camera = FlightCamera(
         world.forest,
@@ -405,6 +491,8 @@ def fly_closed_loop(
     em_step = _controller(dt, ccfg.replace(speed=ccfg.emergency_speed, max_yaw_rate=0.0))
     em_frames = max(1, int(round(ccfg.emergency_duration * cfg.fps)))
     radius = pcfg.collision.vehicle_radius
+    alt0, hold = jnp.float32(cfg.altitude_m), float(cfg.altitude_hold)
+    allowed = tuple(cfg.maneuvers)
 
     def state_of(p, v, yaw) -> MAVState:
         return MAVState(
@@ -418,6 +506,7 @@ def fly_closed_loop(
     yaw_rate = 0.0
     restart = True
     mode, em_left, em_path = DELIBERATIVE, 0, None
+    rearm_left = 0  # frames until alerts may start a maneuver again
     since_reset = [p.copy()]
     since_start = 0
     prev_alert = False
@@ -433,7 +522,9 @@ def fly_closed_loop(
     pending: list[dict] = []
     strips: dict[str, list[dict]] = {"alert": [], "intervention": []}
 
-    t0 = time.perf_counter()
+    stage = dict.fromkeys(("render", "perception", "introspection", "planning", "pilot"), 0.0)
+    clock = time.perf_counter
+    t0 = clock()
     bar = tqdm.tqdm(
         total=n,
         desc=desc or f"fly {condition}",
@@ -444,22 +535,32 @@ def fly_closed_loop(
     )
     for t in range(n):
         # 1. render at the true pose.
+        tic = clock()
         T = _pose(p, yaw)
         R = T[:3, :3]
         frame = camera.capture(t, T, R.T @ np.array([0.0, 0.0, yaw_rate]), R.T @ v)
 
-        def stereo_fn(frame=frame):
-            return camera.stereo_depth(frame)
+        def stereo_fn(frame=frame):  # the right view and SGBM count as rendering
+            start = clock()
+            out = camera.stereo_depth(frame)
+            spent = clock() - start
+            stage["render"] += spent
+            stage["perception"] -= spent
+            return out
 
+        toc = clock()
+        stage["render"] += toc - tic
         # 2. perception.
         if restart:
             depth, info = perception.start(frame, stereo_fn)
             if introspector is not None:
                 introspector.reset()
-            restart, since_start = False, 0
+            restart, since_start, rearm_left = False, 0, rearm
         else:
             depth, info = perception.update(frame, stereo_fn)
             since_start += 1
+        tic = clock()
+        stage["perception"] += tic - toc
         # 3. introspection.
         if score_fn is not None:
             score = float(score_fn(frame))
@@ -467,29 +568,39 @@ def fly_closed_loop(
             score = float(introspector.update(frame.rgb))
         else:
             score = float("nan")
+        toc = clock()
+        stage["introspection"] += toc - tic
         alert = bool(score > threshold)
-        onset = alert and (not prev_alert or (act and mode == DELIBERATIVE))
+        onset = alert and (not prev_alert or (act and mode == DELIBERATIVE and rearm_left == 0))
         prev_alert = alert
         # 4.-5. emergency maneuver or deliberative planning, then one control step.
         acted = False
-        if act and alert and mode == DELIBERATIVE:
-            idx, path = _choose_emergency(jnp.asarray(depth, jnp.float32), Kj, state, pcfg=pcfg)
+        armed = rearm_left == 0
+        if act and alert and mode == DELIBERATIVE and armed:
+            idx, path = choose_maneuver(
+                jnp.asarray(depth, jnp.float32), Kj, state, pcfg=pcfg, allowed=allowed
+            )
             mode, em_left, em_path, acted = EMERGENCY, em_frames, path, True
             em_name = EMERGENCY_NAMES[int(idx)]
+        rearm_left = max(rearm_left - 1, 0)
         frame_mode = mode
         if mode == EMERGENCY:
             new_state, _ = em_step(state, em_path)
             em_left -= 1
             best = -1
             if em_left == 0:
-                mode = DELIBERATIVE
+                mode, rearm_left = DELIBERATIVE, rearm
         else:
-            res = plan(jnp.asarray(depth, jnp.float32), Kj, state, lib, cfg=pcfg)
+            res = plan_with_altitude_hold(
+                jnp.asarray(depth, jnp.float32), Kj, state, lib, alt0, cfg=pcfg, hold=hold
+            )
             new_state, _ = step(state, res["path_w"])
             best = int(res["best"])
         p_new = np.asarray(new_state.position, np.float64)
         v_new = np.asarray(new_state.velocity, np.float64)
         yaw_new = float(new_state.yaw)
+        tic = clock()
+        stage["planning"] += tic - toc
         seg = float(np.linalg.norm(p_new - p))
         distance += seg
         if frame_mode == EMERGENCY:
@@ -538,6 +649,9 @@ def fly_closed_loop(
                     "score": round(score, 4),
                     "acted": acted,
                     "maneuver": em_name if acted else None,
+                    "during": "emergency"
+                    if (frame_mode == EMERGENCY and not acted)
+                    else ("rearm" if not armed else "deliberative"),
                     "overexposed": round(frame.overexposed, 4),
                     "underexposed": round(frame.underexposed, 4),
                     "yaw_rate_dps": round(abs(yaw_rate) * 180 / np.pi, 2),
@@ -545,7 +659,9 @@ def fly_closed_loop(
                     "map_fraction": round(row["map_fraction"], 4),
                 }
             )
-            if len(strips["alert"]) + len(pending) < cfg.max_strips:
+            # Strips of the alerts that act (or would act, in the passive condition).
+            room = len(strips["alert"]) + len(pending) < cfg.max_strips
+            if room and (acted or (not act and armed)):
                 want = [int(t + o) for o in off if 0 <= t + o < n]
                 have = {i: (f, sc) for i, f, sc in ring if i in want}
                 pending.append({"frame": t, "want": want, "got": have})
@@ -589,6 +705,7 @@ def fly_closed_loop(
             yaw_rate = _wrap(yaw_new - yaw) / dt
             p, v, yaw, state = p_new, v_new, yaw_new, new_state
             since_reset.append(p.copy())
+        stage["pilot"] += clock() - tic
         if progress and (t % 20 == 0 or t == n - 1):
             bar.set_postfix(
                 m=f"{distance:.0f}", interventions=len(interventions), alerts=len(alerts)
@@ -613,7 +730,9 @@ def fly_closed_loop(
         interventions=interventions,
         alerts=alerts,
         strips=strips,
-        seconds=time.perf_counter() - t0,
+        seconds=clock() - t0,
+        stage_seconds=stage,
+        lead_s=float(cfg.lead_s),
     )
 
 
