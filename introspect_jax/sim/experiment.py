@@ -373,13 +373,13 @@ def run_flights(
     figures (module docstring) and returns the summary (``flights.json``'s content)."""
     t_start = time.perf_counter()
     root = Path(workdir)
-    fdir = root / "flights"
-    fdir.mkdir(parents=True, exist_ok=True)
-    (root / "config.json").write_text(cfg.to_json())
     need_intro = any(_uses_introspector(cfg, c) for c in cfg.conditions)
     intro_id = introspector_id(cfg.introspection_run) if need_intro else None
     if need_intro and cfg.introspection_run != UNTRAINED:
         _check_introspector(cfg)
+    fdir = root / "flights"
+    fdir.mkdir(parents=True, exist_ok=True)
+    (root / "config.json").write_text(cfg.to_json())
     tasks, done = [], {}
     # Costly conditions first, so that the processes finish together.
     order = sorted(cfg.conditions, key=lambda c: ("vo+introspection", "vo", "exact").index(c))
@@ -723,11 +723,12 @@ def plot_flight_map(cfg: FlyConfig, flights, path: Path) -> None:
     conds = [
         c for c in cfg.conditions if any(f["identity"]["seed"] == seed for f in flights[(dens, c)])
     ]
-    fig, axes = plt.subplots(len(conds), 1, figsize=(14, 3.2 * len(conds)), squeeze=False)
     f0 = world.forest
     runs = {c: next(f for f in flights[(dens, c)] if f["identity"]["seed"] == seed) for c in conds}
     allpos = np.concatenate([np.asarray(f["log"]["position"])[:, :2] for f in runs.values()])
     lo, hi = allpos.min(0) - 4.0, allpos.max(0) + 4.0  # one extent for every panel
+    panel_h = float(np.clip(12.0 * (hi[1] - lo[1]) / max(hi[0] - lo[0], 1.0) + 0.8, 2.5, 7.0))
+    fig, axes = plt.subplots(len(conds), 1, figsize=(13, panel_h * len(conds)), squeeze=False)
     alt = cfg.loop.altitude_m
     ax_xy = (
         f0.trunk_base[:, :2]
@@ -753,7 +754,7 @@ def plot_flight_map(cfg: FlyConfig, flights, path: Path) -> None:
             ax.plot(pos[seg, 0] * em, pos[seg, 1] * em, color="darkorange", lw=2.5)
             start = end
         for a in fl["alerts"]:
-            ax.plot(*a["position"][:2], "*", color="blue", ms=9, mec="navy")
+            ax.plot(*a["position"][:2], "*", color="blue", ms=6, alpha=0.7, zorder=1)
         for i in fl["interventions"]:
             ax.plot(*i["position"][:2], "x", color="red", ms=9, mew=2)
             ax.plot(
@@ -799,13 +800,12 @@ def plot_strips(flights, kind: str, path: Path, max_rows: int = 4) -> None:
     else:
         order = ("vo", "vo+introspection", "exact")
     events = []
+    dens = list(dict.fromkeys(d for d, _ in flights))[::-1]  # the densest forest first
     for cond in order:
-        for (_dens, c), fl in sorted(flights.items(), key=lambda kv: kv[0][0], reverse=True):
-            if c != cond:
-                continue
-            for f in fl:
-                if f["strips"].get(kind):
-                    events.append((f, 0))
+        # Round robin over the densities: seed 0 of each, then seed 1 of each, ...
+        per = [[f for f in flights.get((d, cond), []) if f["strips"].get(kind)] for d in dens]
+        for k in range(max((len(p) for p in per), default=0)):
+            events.extend((p[k], 0) for p in per if k < len(p))
     # The first event of each flight, in that order; an event seen in another condition's
     # flight (the flights of one forest are the same until they diverge) only once.
     rows, seen = [], set()
