@@ -115,25 +115,6 @@ def test_intervention_is_counted_when_the_vehicle_is_driven_at_a_tree():
     assert free.interventions == [] and free.distance_m > 4.0
 
 
-def test_altitude_hold_adds_to_the_planner_and_is_the_planner_without_it():
-    import jax.numpy as jnp
-
-    from introspect_jax import planning as P
-    from introspect_jax.sim.flight import plan_with_altitude_hold
-
-    lib = P.load_library()
-    K = jnp.asarray(sim.FlightCamera(_forest(), _world().forest_cfg, (64, 48)).K, jnp.float32)
-    depth = np.zeros((48, 64), np.float32)
-    depth[20:30, 28:36] = 3.0  # an obstacle ahead
-    high = P.initial_state([0.0, 0.0, 3.3], 0.0, 1.5)
-    ref = P.plan(depth, K, high, lib)
-    same = plan_with_altitude_hold(depth, K, high, lib, 1.8, cfg=P.PlannerConfig(), hold=0.0)
-    np.testing.assert_array_equal(np.asarray(ref["cost"]), np.asarray(same["cost"]))
-    held = plan_with_altitude_hold(depth, K, high, lib, 1.8, cfg=P.PlannerConfig(), hold=0.5)
-    assert float(held["path_w"][-1, 2]) < 3.3 - 0.3  # it heads back down towards 1.8 m
-    assert not bool(held["collides"][held["best"]])
-
-
 def test_maneuver_choice_is_the_planners_rule_and_keeps_to_the_allowed_ones():
     import jax.numpy as jnp
 
@@ -264,12 +245,6 @@ def test_poisson_interval_matches_the_chi_square_form():
     z = E.distance_per_intervention(100.0, 0)
     assert z["estimate"] is None and z["hi"] is None
     np.testing.assert_allclose(z["lo"], 100.0 / 3.6889, rtol=1e-4)
-    from sklearn.metrics import roc_auc_score
-
-    rng = np.random.default_rng(0)
-    x, y = rng.integers(0, 5, 200).astype(float), rng.random(200) < 0.3
-    np.testing.assert_allclose(E.auroc(x, y), roc_auc_score(y, x), rtol=1e-12)
-    assert E.auroc(x, np.zeros(200, bool)) is None
     lo, hi = E.bootstrap_interval([10.0, 30.0, 20.0], [1, 1, 0], resamples=500)
     assert lo is not None and lo <= 30.0 and (hi is None or hi >= 20.0)
 

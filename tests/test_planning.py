@@ -170,6 +170,30 @@ def test_emergency_maneuvers():
     pts = np.array([[-1.0, 0.0, 0.3], [-1.0, 1.0, 0.3], [-1.0, -1.0, 0.3]], np.float32)
     name = P.EMERGENCY_NAMES[int(P.choose_emergency(pts, np.ones(3, bool), 3.4))]
     assert name in ("right", "down_right")
+    # Restricted to some directions: the same rule among them.
+    only = ("up", "left", "down")
+    name = P.EMERGENCY_NAMES[int(P.choose_emergency(pts, np.ones(3, bool), 3.4, allowed=only))]
+    assert name == "down"  # up ends above the ceiling, left runs into the points
+    with pytest.raises(ValueError, match="allowed"):
+        P.choose_emergency(pts, np.ones(3, bool), 1.5, allowed=("sideways",))
+
+
+def test_altitude_hold_adds_to_the_planner_and_is_the_planner_without_it():
+    lib = P.load_library()
+    K = np.array([[50.0, 0.0, 32.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]], np.float32)
+    depth = np.zeros((48, 64), np.float32)
+    depth[20:30, 28:36] = 3.0  # an obstacle ahead
+    high = P.initial_state([0.0, 0.0, 2.6], 0.0, 1.5)
+    ref = P.plan(depth, K, high, lib)
+    for same in (
+        P.plan(depth, K, high, lib, 1.8),  # w_hold = 0 by default
+        P.plan(depth, K, high, lib, None, cfg=P.PlannerConfig(w_hold=0.5)),
+    ):
+        np.testing.assert_array_equal(np.asarray(ref["cost"]), np.asarray(same["cost"]))
+    held = P.plan(depth, K, high, lib, 1.8, cfg=P.PlannerConfig(w_hold=0.5))
+    assert float(ref["path_w"][-1, 2]) > 2.6  # without the hold it climbs over the obstacle
+    assert float(held["path_w"][-1, 2]) < 2.0  # with it, it heads down towards 1.8 m
+    assert not bool(held["collides"][held["best"]])
 
 
 @pytest.mark.slow

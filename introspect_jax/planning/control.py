@@ -173,12 +173,14 @@ def choose_emergency(
     valid: ArrayLike,
     altitude: ArrayLike,
     cfg: ControlConfig = ControlConfig(),
+    allowed: tuple[str, ...] | None = None,
 ) -> jax.Array:
     """Index into ``EMERGENCY_NAMES`` by the rule of the module docstring.
 
     Args:
       points_c: float (P, 3) obstacle points in the camera frame; valid: bool (P,).
       altitude: the vehicle's height above the ground, metres.
+      allowed: the names the choice is restricted to (same rule among them); None: all 8.
     """
     from introspect_jax.planning.collision import clearance
 
@@ -188,4 +190,11 @@ def choose_emergency(
     end_alt = altitude - paths[:, -1, 1]  # camera y is down
     ok = (end_alt >= cfg.min_altitude) & (end_alt <= cfg.max_altitude)
     score = jnp.where(ok, clear, -1.0 + clear * 1e-3)
+    if allowed is not None:
+        bad = [n for n in allowed if n not in EMERGENCY_NAMES]
+        if bad or not allowed:
+            raise ValueError(
+                f"choose_emergency: allowed {allowed!r}; choose from {EMERGENCY_NAMES}"
+            )
+        score = jnp.where(jnp.asarray([n in allowed for n in EMERGENCY_NAMES]), score, -jnp.inf)
     return jnp.argmax(score).astype(jnp.int32)  # first maximum: the documented tie order

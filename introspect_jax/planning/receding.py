@@ -1,7 +1,7 @@
 """Receding-horizon planning and flight: replan from the newest map every frame, track with PD.
 
 ``plan(depth, K, state)`` labels the 78 library trajectories against the depth map, adds an
-altitude-limit cost, picks the best, and returns it in the world frame. ``fly(...)`` closes the
+altitude-limit cost (and, given a target ``altitude``, an altitude-hold cost), picks the best, and returns it in the world frame. ``fly(...)`` closes the
 loop: at every frame (``dt = 1 / fps``) the caller's ``depth_fn(T_w_c)`` gives the newest depth
 map (exact rendered depth, stereo, or a perception system's), the planner picks a trajectory and
 one control step flies it. The caller's ``distance_fn(position)`` (the true clearance to the
@@ -41,6 +41,9 @@ class PlannerConfig(Config):
     control: ControlConfig = ControlConfig()
     goal_yaw: float = 0.0  # goal direction in the world, radians (0 = +x)
     w_altitude: float = 50.0  # cost of a path leaving [min_altitude, max_altitude]
+    # Altitude hold: cost per metre of a path's mean height error to the ``altitude`` given to
+    # ``plan`` (0 or no altitude: none). Without it the height drifts after every climb.
+    w_hold: float = 0.0
 
 
 class Library(NamedTuple):
@@ -56,7 +59,9 @@ def load_library(cfg: LibraryConfig = LibraryConfig()) -> Library:
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def plan(depth, K, state: MAVState, lib: Library, *, cfg: PlannerConfig = PlannerConfig()):
+def plan(
+    depth, K, state: MAVState, lib: Library, altitude=None, *, cfg: PlannerConfig = PlannerConfig()
+):
     """Picks the best library trajectory for one depth map at the vehicle's state.
 
     Args:
@@ -64,9 +69,11 @@ def plan(depth, K, state: MAVState, lib: Library, *, cfg: PlannerConfig = Planne
       K: (3, 3) intrinsics.
       state: the :class:`MAVState` (world frame).
       lib: the :class:`Library`.
+      altitude: target height (metres) of the altitude-hold cost ``cfg.w_hold * mean |z -
+        altitude|`` over each path's samples; None: no such cost.
     Returns:
-      dict: ``collides`` bool (T,), ``cost`` (T,), ``best`` int32, ``path_w`` float32 (S, 3)
-      the chosen trajectory in the world frame.
+      dict: ``collides`` bool (T,), ``clearance`` (T,), ``cost`` (T,), ``best`` int32,
+      ``path_w`` float32 (S, 3) the chosen trajectory in the world frame.
     """
     R = camera_rotation(state.yaw)
     goal_w = jnp.stack([jnp.cos(cfg.goal_yaw), jnp.sin(cfg.goal_yaw), 0.0])
@@ -75,6 +82,8 @@ def plan(depth, K, state: MAVState, lib: Library, *, cfg: PlannerConfig = Planne
     c = cfg.control
     out_of_range = jnp.any((alt < c.min_altitude) | (alt > c.max_altitude), axis=-1)
     extra = cfg.w_altitude * out_of_range.astype(jnp.float32)
+    if altitude is not None and cfg.w_hold:
+        extra = extra + cfg.w_hold * jnp.mean(jnp.abs(alt - altitude), axis=-1)
     res = evaluate_depth(depth, K, lib.paths, goal_c, lib.smooth, extra, cfg=cfg.collision)
     res["path_w"] = body_to_world(lib.paths[res["best"]], state)
     return res

@@ -40,6 +40,7 @@ import numpy as np
 import tqdm
 
 from introspect_jax.configs import Config, check_preset
+from introspect_jax.introspection.metrics import auroc
 from introspect_jax.sim.flight import (
     CONDITIONS,
     EMERGENCY,
@@ -59,7 +60,7 @@ class FlyConfig(Config):
     """The whole experiment: which flights, with which introspector, how many processes."""
 
     # One flight's loop (camera, perception, planner, pilot).
-    loop: ClosedLoopConfig = ClosedLoopConfig(duration_s=45.0)
+    loop: ClosedLoopConfig = ClosedLoopConfig(duration_s=40.0)
     # Forest presets flown (the paper: low and high clutter density).
     densities: tuple[str, ...] = ("low_density", "high_density")
     # Perception conditions (subset of CONDITIONS).
@@ -111,9 +112,10 @@ def preset(name: str) -> FlyConfig:
         )
         return FlyConfig(loop=loop, seeds=1, introspection_run=UNTRAINED, workers=1)
     if name == "demo":
-        # 4 seeds x 45 s x 2 densities x 3 conditions = 21600 frames (about 270 m of flight
-        # per condition); 100 ms per VO frame, 23 ms per exact frame on one core.
-        return FlyConfig(loop=ClosedLoopConfig(duration_s=45.0), seeds=4, workers=2)
+        # 4 seeds x 40 s x 2 densities x 3 conditions = 19200 frames (about 240 m of flight
+        # per condition); about 135 ms per VO frame (VO 87, render 28, introspection 20) and
+        # 32 ms per exact frame on one core.
+        return FlyConfig(loop=ClosedLoopConfig(duration_s=40.0), seeds=4, workers=2)
     return FlyConfig(
         loop=ClosedLoopConfig(image_size=(320, 240), duration_s=300.0),
         seeds=10,
@@ -465,24 +467,6 @@ def _flights(cfg: FlyConfig, root: Path) -> dict[tuple[str, str], list[dict]]:
     return out
 
 
-def auroc(scores: np.ndarray, labels: np.ndarray) -> float | None:
-    """Area under the ROC curve of ``scores`` (N,) for bool ``labels`` (N,) (Mann-Whitney, ties
-    counted half); None without both classes."""
-    s = np.asarray(scores, np.float64)
-    y = np.asarray(labels, bool)
-    pos, neg = s[y], s[~y]
-    if pos.size == 0 or neg.size == 0:
-        return None
-    order = np.argsort(np.concatenate([pos, neg]), kind="stable")
-    ranks = np.empty(order.size)
-    allv = np.concatenate([pos, neg])[order]
-    # Average ranks over ties.
-    _, first, counts = np.unique(allv, return_index=True, return_counts=True)
-    avg = first + (counts - 1) / 2.0 + 1.0
-    ranks[order] = np.repeat(avg, counts)
-    return float((ranks[: pos.size].sum() - pos.size * (pos.size + 1) / 2) / (pos.size * neg.size))
-
-
 def _score_before_failure(flights: list[dict], lead_s: float, fps: float):
     """Frame scores of the deliberative frames, and whether an intervention follows within
     ``lead_s`` (the frames a perfect failure predictor would flag)."""
@@ -526,7 +510,8 @@ def summarise(cfg: FlyConfig, root: str | os.PathLike) -> dict[str, Any]:
         scored = sum(x["scored_frames"] for x in s)
         onsets = sum(x["alert_onsets"] for x in s)
         sc, lab = _score_before_failure(flights, cfg.loop.lead_s, cfg.loop.fps)
-        roc = auroc(sc, lab) if scored else None
+        both = scored and 0 < int(lab.sum()) < lab.size
+        roc = auroc(lab, sc) if both else None
         rows.append(
             {
                 "density": dens,

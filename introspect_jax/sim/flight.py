@@ -27,8 +27,8 @@ trained on), :func:`fly_closed_loop` runs:
    given, only scores (passively: the same vehicle, nothing acts on the score), so one can see
    whether its alerts precede the failures;
 4. **planning**: receding horizon over the 78-trajectory library on the map, every frame
-   (:func:`~introspect_jax.planning.receding.plan`'s costs, plus an altitude-hold cost towards
-   ``altitude_m``: :func:`plan_with_altitude_hold`);
+   (:func:`~introspect_jax.planning.receding.plan`, with its altitude-hold cost towards
+   ``altitude_m``);
 5. **control**: one pure pursuit + PD step (:func:`~introspect_jax.planning.control.control_step`)
    of the point-mass vehicle model (1.5 m/s cruise, acceleration and yaw-rate limits);
 6. **safety pilot** (:mod:`introspect_jax.sim.hazard`): if, with its new velocity, the vehicle
@@ -66,18 +66,17 @@ import numpy as np
 import tqdm
 
 from introspect_jax.configs import Config
-from introspect_jax.planning.collision import clearance, depth_to_obstacles, evaluate_depth
+from introspect_jax.planning.collision import depth_to_obstacles
 from introspect_jax.planning.control import (
     EMERGENCY_NAMES,
     ControlConfig,
     MAVState,
     body_to_world,
-    camera_rotation,
     choose_emergency,
     control_step,
     emergency_paths,
 )
-from introspect_jax.planning.receding import Library, PlannerConfig, load_library
+from introspect_jax.planning.receding import PlannerConfig, load_library, plan
 from introspect_jax.sim.camera import FlightCamera, Frame
 from introspect_jax.sim.hazard import Obstacles, safe_reset
 from introspect_jax.sim.perception import ExactDepth, IncrementalVO, MapSource
@@ -110,12 +109,11 @@ class ClosedLoopConfig(Config):
     # Height of the camera at the start and after a reset, metres.
     altitude_m: float = 1.8
     # Planner: library, collision checking and costs, control (speed 1.5 m/s, emergency
-    # maneuvers: 0.5 m/s for 3 s), altitude limits. ``goal_yaw`` is set by the world.
-    planner: PlannerConfig = PlannerConfig()
-    # Altitude hold: cost per metre of a path's mean height error to altitude_m, added to the
-    # planner's (0 = ``receding.plan`` exactly). Without it the height drifts after every
-    # climb and "up" maneuvers, and at the ceiling only sideways maneuvers are left.
-    altitude_hold: float = 0.5
+    # maneuvers: 0.5 m/s for 3 s), altitude limits. ``goal_yaw`` is set by the world. Its
+    # altitude hold (``w_hold``, per metre of a path's mean height error to altitude_m) is on:
+    # without it the height drifts after every climb and "up" maneuver, and at the ceiling
+    # only sideways maneuvers are left.
+    planner: PlannerConfig = PlannerConfig(w_hold=0.5)
     # Renderer, camera effects and SGBM stereo (as the simulated dataset's).
     render: RenderConfig = RenderConfig()
     effects: EffectsConfig = EffectsConfig()
@@ -221,57 +219,16 @@ def _controller(dt: float, ccfg: ControlConfig):
     return jax.jit(functools.partial(control_step, dt=dt, cfg=ccfg))
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "hold"))
-def plan_with_altitude_hold(
-    depth, K, state: MAVState, lib: Library, altitude, *, cfg: PlannerConfig, hold: float
-):
-    """:func:`~introspect_jax.planning.receding.plan` with an extra cost ``hold * mean |z -
-    altitude|`` per path (z: the path samples' heights, metres); ``hold = 0`` is ``plan``.
-
-    Args:
-      depth: float32 (H, W) metres, 0 unknown. K: (3, 3). state: :class:`MAVState`.
-      lib: the :class:`~introspect_jax.planning.receding.Library`. altitude: target height, m.
-    Returns:
-      the dict of ``plan``: ``collides`` (T,), ``clearance`` (T,), ``cost`` (T,), ``best``,
-      ``path_w`` float32 (S, 3).
-    """
-    R = camera_rotation(state.yaw)
-    goal_w = jnp.stack([jnp.cos(cfg.goal_yaw), jnp.sin(cfg.goal_yaw), 0.0])
-    goal_c = R.T @ goal_w
-    alt = state.position[2] - lib.paths[..., 1]  # camera y is down
-    c = cfg.control
-    out_of_range = jnp.any((alt < c.min_altitude) | (alt > c.max_altitude), axis=-1)
-    extra = cfg.w_altitude * out_of_range.astype(jnp.float32)
-    if hold:
-        extra = extra + hold * jnp.mean(jnp.abs(alt - altitude), axis=-1)
-    res = evaluate_depth(depth, K, lib.paths, goal_c, lib.smooth, extra, cfg=cfg.collision)
-    res["path_w"] = body_to_world(lib.paths[res["best"]], state)
-    return res
-
-
 @functools.partial(jax.jit, static_argnames=("pcfg", "allowed"))
 def choose_maneuver(depth, K, state: MAVState, *, pcfg: PlannerConfig, allowed: tuple[str, ...]):
     """The emergency maneuver from the current map: ``(index into EMERGENCY_NAMES, its world
-    path float32 (S, 3))``.
-
-    With every maneuver allowed this is :func:`~introspect_jax.planning.control.choose_emergency`
-    on the map's obstacle points (``depth_to_obstacles``); otherwise the same rule (most
-    clearance among those keeping the height in range, ties in the names' order) over the
-    ``allowed`` ones only.
-    """
+    path float32 (S, 3))``, by :func:`~introspect_jax.planning.control.choose_emergency` on the
+    map's obstacle points (``depth_to_obstacles``) among the ``allowed`` ones."""
     pts, valid = depth_to_obstacles(depth, K, pcfg.collision)
     c = pcfg.control
-    paths = jnp.asarray(emergency_paths(c), jnp.float32)
-    if set(allowed) == set(EMERGENCY_NAMES):
-        idx = choose_emergency(pts, valid, state.position[2], c)
-    else:
-        mask = jnp.asarray([n in allowed for n in EMERGENCY_NAMES])
-        clear = jnp.minimum(clearance(paths, pts, valid), 1e3)
-        end_alt = state.position[2] - paths[:, -1, 1]  # camera y is down
-        ok = (end_alt >= c.min_altitude) & (end_alt <= c.max_altitude)
-        score = jnp.where(ok, clear, -1.0 + clear * 1e-3)
-        idx = jnp.argmax(jnp.where(mask, score, -jnp.inf)).astype(jnp.int32)
-    return idx, body_to_world(paths[idx], state)
+    allowed = None if set(allowed) == set(EMERGENCY_NAMES) else allowed
+    idx = choose_emergency(pts, valid, state.position[2], c, allowed)
+    return idx, body_to_world(jnp.asarray(emergency_paths(c), jnp.float32)[idx], state)
 
 
 def _pose(position: np.ndarray, yaw: float) -> np.ndarray:
@@ -491,7 +448,7 @@ def fly_closed_loop(
     em_step = _controller(dt, ccfg.replace(speed=ccfg.emergency_speed, max_yaw_rate=0.0))
     em_frames = max(1, int(round(ccfg.emergency_duration * cfg.fps)))
     radius = pcfg.collision.vehicle_radius
-    alt0, hold = jnp.float32(cfg.altitude_m), float(cfg.altitude_hold)
+    alt0 = jnp.float32(cfg.altitude_m)
     allowed = tuple(cfg.maneuvers)
 
     def state_of(p, v, yaw) -> MAVState:
@@ -591,9 +548,7 @@ def fly_closed_loop(
             if em_left == 0:
                 mode, rearm_left = DELIBERATIVE, rearm
         else:
-            res = plan_with_altitude_hold(
-                jnp.asarray(depth, jnp.float32), Kj, state, lib, alt0, cfg=pcfg, hold=hold
-            )
+            res = plan(jnp.asarray(depth, jnp.float32), Kj, state, lib, alt0, cfg=pcfg)
             new_state, _ = step(state, res["path_w"])
             best = int(res["best"])
         p_new = np.asarray(new_state.position, np.float64)

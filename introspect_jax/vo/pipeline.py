@@ -3,13 +3,15 @@ keyframe's semi-dense inverse depth, switch keyframes by distance and overlap (L
 tracking + mapping threads, run one after the other per frame).
 
 The per-frame work (alignment, keyframe decision, stereo update or propagation, depth of the
-current frame) is one pure function :func:`vo_step`, jitted once; :func:`run_vo` is a Python
-loop over it (with a tqdm bar) that keeps the keyframe's world pose in float64 on the host.
+current frame) is one pure function :func:`vo_step`, jitted once; :class:`VOTracker` calls it
+frame by frame and keeps the keyframe's world pose in float64 on the host, and
+:func:`run_vo` is a loop over the tracker (with a tqdm bar).
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -155,8 +157,139 @@ def _se3_inv(T: np.ndarray) -> np.ndarray:
     return out
 
 
+class TrackedFrame(NamedTuple):
+    """What :class:`VOTracker` reports for one frame (H x W images).
+
+    Attributes:
+      T_w_c: float64 (4, 4) estimated camera pose (camera to world).
+      idepth, idepth_var: float32 (H, W) inverse depth in the frame (1/m, 0 unknown) and its
+        variance (1/m^2).
+      good_ratio, good_area, usage, cost: tracking quality (see AlignResult); a start reports
+        1, 1, 1, 0.
+      converged: tracking-lost test passed (True at a start).
+      keyframe: the frame became a keyframe (a start is one).
+      reinit: the map was restarted from depth after a tracking loss.
+    """
+
+    T_w_c: np.ndarray
+    idepth: np.ndarray
+    idepth_var: np.ndarray
+    good_ratio: float
+    good_area: float
+    usage: float
+    cost: float
+    converged: bool
+    keyframe: bool
+    reinit: bool
+
+
+class VOTracker:
+    """The direct VO frame by frame: one jitted :func:`vo_step` per frame plus the host-side
+    bookkeeping (keyframe pose in float64, constant-velocity prediction, re-initialisation
+    when tracking is lost). :func:`run_vo` is a loop over it; a closed loop
+    (:mod:`introspect_jax.sim.perception`) calls it as frames arrive.
+
+    Args:
+      K: float (3, 3) intrinsics.
+      config: :class:`VOConfig` (``init`` says which depth :meth:`start` needs).
+      name: what error messages call the image stream.
+    """
+
+    def __init__(self, K, config: VOConfig | None = None, *, name: str = "VO"):
+        self.config = config or VOConfig()
+        self.name = name
+        K = np.asarray(K, np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+            raise ValueError(f"{name}: K must be a finite (3, 3) matrix, got {K!r}")
+        self._K = jnp.asarray(K, jnp.float32)
+        self._dmap: mp.DepthMap | None = None
+
+    @property
+    def depth_map(self) -> mp.DepthMap | None:
+        """The current keyframe's :class:`~introspect_jax.vo.mapping.DepthMap`."""
+        return self._dmap
+
+    def start(self, image, *, depth=None, T_w_c=None, key=None) -> TrackedFrame:
+        """A new keyframe at ``image``: the first frame, or a restart.
+
+        Args:
+          image: float32 (H, W) grey frame.
+          depth: float (H, W) metres (0 unknown) initialising the map; required unless
+            ``config.init == "random"``.
+          T_w_c: float (4, 4) pose anchoring the trajectory; None: the identity.
+          key: PRNG key of the ``"random"`` initialisation; None: ``PRNGKey(config.seed)``.
+        """
+        cfg = self.config
+        image = np.asarray(image, np.float32)
+        if image.ndim != 2:
+            raise ValueError(f"{self.name}: expected an (H, W) grey frame, got {image.shape}")
+        if cfg.init == "random":
+            key = jax.random.PRNGKey(cfg.seed) if key is None else key
+            self._dmap = mp.init_random(image, key, cfg.mapping)
+        else:
+            if depth is None:
+                raise ValueError(f"{self.name}: VOConfig.init={cfg.init!r} needs the start's depth")
+            self._dmap = mp.init_from_depth(image, depth, cfg.mapping)
+        T = np.eye(4) if T_w_c is None else np.asarray(T_w_c, np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"{self.name}: T_w_c must be a finite (4, 4) pose, got {T!r}")
+        self._T_w_kf = T.copy()
+        self._T_w_prev = T.copy()
+        self._V = np.eye(4)  # constant-velocity motion T_c(i)_c(i-1)
+        return TrackedFrame(
+            T.copy(),
+            np.asarray(self._dmap.idepth),
+            np.asarray(self._dmap.var),
+            1.0, 1.0, 1.0, 0.0, True, True, False,
+        )  # fmt: skip
+
+    def track(self, image, depth_fn: Callable[[], np.ndarray | None] | None = None) -> TrackedFrame:
+        """Tracks ``image`` against the keyframe map, then refines or replaces the map.
+
+        Args:
+          image: float32 (H, W) grey frame, the keyframe's shape.
+          depth_fn: ``() -> depth (H, W) or None``, called only when tracking is lost and
+            ``config.reinit_on_loss`` (the map restarts from it; None: it stays lost).
+        """
+        if self._dmap is None:
+            raise RuntimeError(f"{self.name}: VOTracker.track before start")
+        cfg = self.config
+        img = np.asarray(image, np.float32)
+        if img.shape != self._dmap.image.shape:
+            raise ValueError(
+                f"{self.name}: frame has shape {img.shape}, "
+                f"expected {tuple(self._dmap.image.shape)}"
+            )
+        T_prev_kf = _se3_inv(self._T_w_prev) @ self._T_w_kf
+        T_init = (self._V @ T_prev_kf).astype(np.float32)
+        out = _vo_step_jit(self._dmap, jnp.asarray(img), jnp.asarray(T_init), self._K, cfg)
+        T_cur_kf = _orthonormal(np.asarray(out.T_cur_kf, np.float64))
+        T_w_cur = self._T_w_kf @ _se3_inv(T_cur_kf)
+        self._V = _orthonormal(_se3_inv(T_w_cur) @ self._T_w_prev)
+        self._T_w_prev = T_w_cur
+        keyframe = bool(out.is_keyframe)
+        if keyframe:
+            self._T_w_kf = T_w_cur
+        self._dmap = out.dmap
+        idepth, var = np.asarray(out.idepth), np.asarray(out.idepth_var)
+        converged, reinit = bool(out.track.converged), False
+        if not converged and cfg.reinit_on_loss and cfg.init != "random" and depth_fn is not None:
+            depth = depth_fn()
+            if depth is not None:
+                self._dmap = mp.init_from_depth(img, depth, cfg.mapping)
+                self._T_w_kf = T_w_cur
+                idepth, var = np.asarray(self._dmap.idepth), np.asarray(self._dmap.var)
+                reinit = keyframe = True
+        tr = out.track
+        return TrackedFrame(
+            T_w_cur, idepth, var,
+            float(tr.good_ratio), float(tr.good_area), float(tr.usage), float(tr.cost),
+            converged, keyframe, reinit,
+        )  # fmt: skip
+
+
 def run_vo(sequence: Sequence, *, config: VOConfig | None = None) -> VOResult:
-    """Runs the direct VO over a sequence.
+    """Runs the direct VO over a sequence (a loop over :class:`VOTracker`).
 
     Args:
       sequence: any :class:`introspect_jax.data.sequence.Sequence`; its grey frames, ``K`` and
@@ -169,69 +302,45 @@ def run_vo(sequence: Sequence, *, config: VOConfig | None = None) -> VOResult:
     """
     cfg = config or VOConfig()
     n = len(sequence)
+    name = getattr(sequence, "name", "sequence")
     if n == 0:
-        raise ValueError(f"{getattr(sequence, 'name', 'sequence')}: has no frames")
-    K = np.asarray(sequence.K, np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise ValueError(f"{sequence.name}: K must be a finite (3, 3) matrix, got {K!r}")
-    K32 = jnp.asarray(K, jnp.float32)
-    img0 = sequence.grey(0)
-    if cfg.init == "random":
-        dmap = mp.init_random(img0, jax.random.PRNGKey(cfg.seed), cfg.mapping)
-    else:
-        depth0 = sequence.stereo_depth(0) if cfg.init == "stereo" else sequence.depth(0)
-        if depth0 is None:
-            raise ValueError(f"{sequence.name}: VOConfig.init={cfg.init!r} needs frame 0's depth")
-        dmap = mp.init_from_depth(img0, depth0, cfg.mapping)
-    H, W = img0.shape
-    T_w_kf = np.eye(4)
+        raise ValueError(f"{name}: has no frames")
+    tracker = VOTracker(sequence.K, cfg, name=name)
+
+    def depth_of(i):
+        return sequence.stereo_depth(i) if cfg.init == "stereo" else sequence.depth(i)
+
+    T0 = None
     if cfg.anchor_first_pose:
         P0 = np.asarray(sequence.poses[0], np.float64)
         if P0.shape == (4, 4) and np.all(np.isfinite(P0)):
-            T_w_kf = P0
-    poses = np.zeros((n, 4, 4))
-    poses[0] = T_w_kf
-    idepth = np.zeros((n, H, W), np.float32)
-    var = np.zeros((n, H, W), np.float32)
-    idepth[0], var[0] = np.asarray(dmap.idepth), np.asarray(dmap.var)
-    q = {k: np.zeros(n, np.float32) for k in ("good_ratio", "good_area", "usage", "cost")}
-    for k in ("good_ratio", "good_area", "usage"):
-        q[k][0] = 1.0
-    conv = np.ones(n, bool)
-    kf = np.zeros(n, bool)
-    kf[0] = True
-    reinit = np.zeros(n, bool)
-    V = np.eye(4)  # constant-velocity motion T_c(i)_c(i-1)
+            T0 = P0
+    depth0 = None if cfg.init == "random" else depth_of(0)
+    if cfg.init != "random" and depth0 is None:
+        raise ValueError(f"{name}: VOConfig.init={cfg.init!r} needs frame 0's depth")
+    frames = [tracker.start(sequence.grey(0), depth=depth0, T_w_c=T0)]
     it = range(1, n)
     if cfg.progress:
         it = tqdm(it, desc=f"vo {getattr(sequence, 'name', '')}", leave=False)
     for i in it:
         img = sequence.grey(i)
-        if img.shape != (H, W):
-            raise ValueError(f"{sequence.name}: frame {i} has shape {img.shape}, expected {(H, W)}")
-        T_prev_kf = _se3_inv(poses[i - 1]) @ T_w_kf
-        T_init = (V @ T_prev_kf).astype(np.float32)
-        out = _vo_step_jit(dmap, jnp.asarray(img), jnp.asarray(T_init), K32, cfg)
-        T_cur_kf = _orthonormal(np.asarray(out.T_cur_kf, np.float64))
-        poses[i] = T_w_kf @ _se3_inv(T_cur_kf)
-        V = _orthonormal(_se3_inv(poses[i]) @ poses[i - 1])
-        if bool(out.is_keyframe):
-            T_w_kf = poses[i]
-            kf[i] = True
-        dmap = out.dmap
-        idepth[i], var[i] = np.asarray(out.idepth), np.asarray(out.idepth_var)
-        for k in q:
-            q[k][i] = float(getattr(out.track, k))
-        conv[i] = bool(out.track.converged)
-        if not conv[i] and cfg.reinit_on_loss and cfg.init != "random":
-            depth = sequence.stereo_depth(i) if cfg.init == "stereo" else sequence.depth(i)
-            if depth is not None:
-                dmap = mp.init_from_depth(img, depth, cfg.mapping)
-                T_w_kf = poses[i]
-                reinit[i] = kf[i] = True
-                idepth[i], var[i] = np.asarray(dmap.idepth), np.asarray(dmap.var)
+        if img.shape != frames[0].idepth.shape:
+            raise ValueError(
+                f"{name}: frame {i} has shape {img.shape}, expected {frames[0].idepth.shape}"
+            )
+        frames.append(tracker.track(img, depth_fn=lambda i=i: depth_of(i)))
+    col = lambda k, dt: np.asarray([getattr(f, k) for f in frames], dt)
     return VOResult(
-        poses, idepth, var, q["good_ratio"], q["good_area"], q["usage"], q["cost"], conv, kf, reinit
+        col("T_w_c", np.float64),
+        col("idepth", np.float32),
+        col("idepth_var", np.float32),
+        col("good_ratio", np.float32),
+        col("good_area", np.float32),
+        col("usage", np.float32),
+        col("cost", np.float32),
+        col("converged", bool),
+        col("keyframe", bool),
+        col("reinit", bool),
     )
 
 
