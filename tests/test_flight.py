@@ -115,6 +115,26 @@ def test_intervention_is_counted_when_the_vehicle_is_driven_at_a_tree():
     assert free.interventions == [] and free.distance_m > 4.0
 
 
+def test_repeated_interventions_are_reset_further_back():
+    # The reset keeps the goal heading, so the blind vehicle flies at the same trunk again.
+    cfg = CFG.replace(reset_max_turn_deg=0.0)
+    world, n = _world([(8.0, 0.0)]), 200
+    rec = sim.fly_closed_loop(world, cfg, "exact", perception=Blind(), num_frames=n)
+    ints = rec.interventions
+    assert len(ints) >= 3 and [i["repeat"] for i in ints[:3]] == [0, 1, 2]
+    for i in ints[:3]:  # flown back along the trail (straight here): (k + 1) * reset_back_m
+        back = i["position"][0] - i["reset_to"][0]
+        assert back >= cfg.reset_back_m * (i["repeat"] + 1) - 0.05
+    assert ints[1]["reset_to"][0] < ints[0]["reset_to"][0] - 1.0
+    # Without escalation the pilot hands back the same state, and the failure replays.
+    flat = sim.fly_closed_loop(world, cfg.replace(reset_repeat_m=0.0), "exact",
+                               perception=Blind(), num_frames=n)  # fmt: skip
+    assert len(flat.interventions) > len(ints)
+    assert all(i["repeat"] == 0 for i in flat.interventions)
+    for i in flat.interventions[1:3]:  # (the trail's samples differ by centimetres)
+        np.testing.assert_allclose(i["reset_to"], flat.interventions[0]["reset_to"], atol=0.2)
+
+
 def test_maneuver_choice_is_the_planners_rule_and_keeps_to_the_allowed_ones():
     import jax.numpy as jnp
 

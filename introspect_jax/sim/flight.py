@@ -34,8 +34,11 @@ trained on), :func:`fly_closed_loop` runs:
 6. **safety pilot** (:mod:`introspect_jax.sim.hazard`): if, with its new velocity, the vehicle
    would touch a trunk, crown, bush or the ground within ``ttc_s`` (0.5 s), the pilot
    intervenes: the intervention is counted, the vehicle is put back on a safe state (flown back
-   along its path by ``reset_back_m`` or more to a point ``reset_clearance_m`` clear, turned
-   towards free space near the goal direction, hovering), the perception restarts there (the VO
+   along the path it came by, ``reset_back_m`` or more, to a point ``reset_clearance_m`` clear,
+   turned towards free space near the goal direction, hovering; an intervention within
+   ``reset_repeat_m`` of the previous one goes back one more ``reset_back_m`` each time, as a
+   pilot would rather than hand back the same state: the loop is deterministic, so the same
+   reset would replay the same failure), the perception restarts there (the VO
    from that frame's stereo depth) and the introspector forgets its flow history; the flight
    goes on.
 
@@ -140,6 +143,9 @@ class ClosedLoopConfig(Config):
     # the heading with the most free space over reset_lookahead_m.
     reset_back_m: float = 1.5
     reset_clearance_m: float = 1.0
+    # An intervention within reset_repeat_m of the previous one is a repeat: the k-th repeat in
+    # a row goes back (k + 1) * reset_back_m (0: never escalate).
+    reset_repeat_m: float = 2.0
     reset_lookahead_m: float = 5.0
     reset_max_turn_deg: float = 90.0
     reset_step_deg: float = 15.0
@@ -159,6 +165,8 @@ class ClosedLoopConfig(Config):
             raise ValueError("ClosedLoopConfig: fps and duration_s must be > 0")
         if self.ttc_s < 0 or self.ttc_step_m <= 0:
             raise ValueError("ClosedLoopConfig: need ttc_s >= 0 and ttc_step_m > 0")
+        if self.reset_back_m < 0 or self.reset_repeat_m < 0:
+            raise ValueError("ClosedLoopConfig: need reset_back_m >= 0 and reset_repeat_m >= 0")
         if not self.strip_offsets or list(self.strip_offsets) != sorted(self.strip_offsets):
             raise ValueError("ClosedLoopConfig.strip_offsets must be non-empty and increasing")
         if self.threshold is not None and not np.isfinite(self.threshold):
@@ -464,7 +472,8 @@ def fly_closed_loop(
     restart = True
     mode, em_left, em_path = DELIBERATIVE, 0, None
     rearm_left = 0  # frames until alerts may start a maneuver again
-    since_reset = [p.copy()]
+    trail = [p.copy()]  # the collision-free path flown to here (continuous across resets)
+    last_hit, repeats = None, 0
     since_start = 0
     prev_alert = False
     distance = em_distance = 0.0
@@ -626,11 +635,15 @@ def fly_closed_loop(
             p_new, v_new, radius=radius, horizon_s=cfg.ttc_s, step_m=cfg.ttc_step_m
         )
         if hit is not None:
+            near = last_hit is not None and np.linalg.norm(p_new - last_hit) < cfg.reset_repeat_m
+            repeats = repeats + 1 if near else 0
+            last_hit = p_new.copy()
+            path = np.stack(trail + [p_new])
             pos, new_yaw = safe_reset(
                 obstacles,
-                np.stack(since_reset + [p_new]),
+                path,
                 goal_yaw=pcfg.goal_yaw,
-                back_m=cfg.reset_back_m,
+                back_m=cfg.reset_back_m * (repeats + 1),
                 clearance_m=cfg.reset_clearance_m,
                 radius=radius + pcfg.collision.margin,
                 lookahead_m=cfg.reset_lookahead_m,
@@ -645,6 +658,7 @@ def fly_closed_loop(
                 "mode": "emergency" if frame_mode == EMERGENCY else "deliberative",
                 "reset_to": np.round(pos, 3).tolist(),
                 "reset_yaw": round(new_yaw, 4),
+                "repeat": repeats,
             }
             rec.update(_diagnostics(rows, t, cfg.fps, cfg.lead_s, threshold))
             interventions.append(rec)
@@ -654,12 +668,14 @@ def fly_closed_loop(
                 strips["intervention"].append(_strip(t, want, have))
             p, v, yaw, yaw_rate = pos, np.zeros(3), new_yaw, 0.0
             state = state_of(p, v, yaw)
-            since_reset = [p.copy()]
+            # The path back to the reset point stays the trail (the pilot flew it back).
+            at = np.nonzero(np.all(path == pos, axis=1))[0]
+            trail = list(path[: int(at[-1]) + 1]) if at.size else [p.copy()]
             restart, mode, em_left, em_path, prev_alert = True, DELIBERATIVE, 0, None, False
         else:
             yaw_rate = _wrap(yaw_new - yaw) / dt
             p, v, yaw, state = p_new, v_new, yaw_new, new_state
-            since_reset.append(p.copy())
+            trail.append(p.copy())
         stage["pilot"] += clock() - tic
         if progress and (t % 20 == 0 or t == n - 1):
             bar.set_postfix(

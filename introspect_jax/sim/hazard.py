@@ -124,8 +124,9 @@ def safe_reset(
 
     Args:
       obstacles: the true geometry.
-      path: float (N, 3) positions flown since the last reset (or the start), oldest first;
-        the last is where the pilot took over.
+      path: float (N, 3) a collision-free path flown to here, oldest first (the closed loop
+        gives the whole flight's, continuous across resets); the last is where the pilot took
+        over.
       goal_yaw: the goal direction, rad.
       back_m: minimum path length flown back, metres.
       clearance_m: minimum true clearance of the reset position, metres.
