@@ -8,6 +8,8 @@ Examples:
   python experiments/extract_flow.py --sequences data/forest --output flow/forest
 
 Run it again after an interruption: finished videos are skipped, a half-written one is redone.
+Several processes (e.g. one per host, --coordinator-address/--num-processes/--process-id or
+the JAX_* / SLURM variables) split the videos between them and write the same store.
 Exit status 1 when some video failed (all are listed at the end and in failures.json).
 """
 
@@ -16,6 +18,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+import jax
+
+from introspect_jax.cli import add_distributed_args, init_distributed
 from introspect_jax.configs import override
 from introspect_jax.flow.extract import (
     ExtractConfig,
@@ -56,7 +61,9 @@ def main(argv: list[str] | None = None) -> int:
         help="override any ExtractConfig field, e.g. tvl1.iterations=10",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_distributed_args(p)
     args = p.parse_args(argv)
+    init_distributed(args)  # several processes split the videos between them
 
     size = None
     if args.size:
@@ -85,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     real = args.input or args.sequences
     out = args.output or ("checkpoints/flow_store" if real else "checkpoints/flow_store_demo")
     report = extract_flow_store(source, out, config, progress=not args.no_progress)
-    print(report.summary())
+    if jax.process_index() == 0:
+        print(report.summary())
     return 1 if report.failed else 0
 
 

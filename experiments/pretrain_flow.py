@@ -22,7 +22,13 @@ import json
 import os
 import sys
 
-from introspect_jax.cli import add_config_args, default_workdir, resolve_config
+from introspect_jax.cli import (
+    add_config_args,
+    add_distributed_args,
+    default_workdir,
+    init_distributed,
+    resolve_config,
+)
 from introspect_jax.train.pretrain import (
     DEFAULT_DATA_ROOT,
     DatasetPaths,
@@ -46,6 +52,7 @@ def _dataset(parser, name: str, root: str, splits: str):
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_config_args(parser)
+    add_distributed_args(parser)
     parser.add_argument("--ucf101-root", default="", help="the UCF-101 video folder")
     parser.add_argument("--ucf101-splits", default="", help="the ucfTrainTestlist folder")
     parser.add_argument("--hmdb51-root", default="", help="the HMDB-51 video folder")
@@ -56,6 +63,7 @@ def main(argv: list[str] | None = None) -> dict:
         "--data-root", default=DEFAULT_DATA_ROOT, help="built-in data and default flow store"
     )
     args = parser.parse_args(argv)
+    init_distributed(args)  # several processes: before any JAX work
     cfg = resolve_config(args, PretrainConfig, preset)
     if args.split is not None:
         cfg = cfg.replace(split=args.split)

@@ -23,7 +23,13 @@ import json
 import os
 import sys
 
-from introspect_jax.cli import add_config_args, default_workdir, resolve_config
+from introspect_jax.cli import (
+    add_config_args,
+    add_distributed_args,
+    default_workdir,
+    init_distributed,
+    resolve_config,
+)
 from introspect_jax.introspection.train import (
     IntrospectionConfig,
     preset,
@@ -46,6 +52,7 @@ def _sequences(parser, flag: str, paths: list[str]):
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_config_args(parser)
+    add_distributed_args(parser)
     parser.add_argument("--train", nargs="+", default=[], help="training sequence folders")
     parser.add_argument("--val", nargs="+", default=[], help="validation sequence folders")
     parser.add_argument(
@@ -58,6 +65,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--temporal-weights", default="", help="pretrain_flow.py run folder")
     parser.add_argument("--no-temporal-weights", action="store_true")
     args = parser.parse_args(argv)
+    init_distributed(args)  # several processes: before any JAX work
     cfg = resolve_config(args, IntrospectionConfig, preset)
     if bool(args.train) != bool(args.val):
         parser.error("--train and --val go together")

@@ -14,13 +14,20 @@ import argparse
 import json
 import sys
 
-from introspect_jax.cli import add_config_args, default_workdir, resolve_config
+from introspect_jax.cli import (
+    add_config_args,
+    add_distributed_args,
+    default_workdir,
+    init_distributed,
+    resolve_config,
+)
 from introspect_jax.train.two_stack import TwoStackTrainConfig, preset, train_two_stack
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_config_args(parser)
+    add_distributed_args(parser)
     parser.add_argument(
         "--spatial-weights",
         default="",
@@ -30,6 +37,7 @@ def main(argv: list[str] | None = None) -> dict:
         "--spatial-weights-layout", default="", choices=["", "caffe", "torchvision"]
     )
     args = parser.parse_args(argv)
+    init_distributed(args)  # several processes: before any JAX work
     cfg = resolve_config(args, TwoStackTrainConfig, preset)
     if args.spatial_weights:
         cfg = cfg.replace(spatial_weights=args.spatial_weights)

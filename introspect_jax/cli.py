@@ -1,4 +1,7 @@
-"""Shared command-line plumbing of the experiment scripts: presets, ``--set`` and work dirs."""
+"""Shared command-line plumbing of the experiment scripts: presets, ``--set``, work dirs, and
+the flags that join a multi-process run (``--coordinator-address``, ``--num-processes``,
+``--process-id``; each falls back to ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` /
+``JAX_PROCESS_ID``, then to SLURM's variables, see :mod:`introspect_jax.train.parallel`)."""
 
 from __future__ import annotations
 
@@ -37,6 +40,37 @@ def add_config_args(parser: argparse.ArgumentParser, *, default_preset: str = "d
         "--workdir", default="", help="run folder; restarting with the same folder resumes the run"
     )
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def add_distributed_args(parser: argparse.ArgumentParser) -> None:
+    """Adds ``--coordinator-address``, ``--num-processes`` and ``--process-id`` (the script
+    then calls :func:`init_distributed` first thing)."""
+    group = parser.add_argument_group(
+        "several processes (one per host or per GPU; default: the JAX_* or SLURM variables)"
+    )
+    group.add_argument(
+        "--coordinator-address",
+        default=None,
+        metavar="HOST:PORT",
+        help="process 0's address, reachable by all (env JAX_COORDINATOR_ADDRESS)",
+    )
+    group.add_argument(
+        "--num-processes", type=int, default=None, help="processes in the run (JAX_NUM_PROCESSES)"
+    )
+    group.add_argument(
+        "--process-id", type=int, default=None, help="this process, 0 .. N-1 (JAX_PROCESS_ID)"
+    )
+
+
+def init_distributed(args: argparse.Namespace) -> bool:
+    """Joins the multi-process run the flags (or the environment) ask for, before any JAX
+    work; returns whether there are several processes. A bad setting exits naming it."""
+    from introspect_jax.train import parallel
+
+    try:
+        return parallel.initialize(args.coordinator_address, args.num_processes, args.process_id)
+    except ValueError as e:
+        raise SystemExit(str(e)) from e
 
 
 def resolve_config(args: argparse.Namespace, cls: type[C], preset_fn: Callable[[str], C]) -> C:

@@ -35,7 +35,7 @@ from pathlib import Path
 import grain
 import numpy as np
 
-from introspect_jax.data.loader import iterate
+from introspect_jax.data.loader import iterate, step_batches
 from introspect_jax.data.splits import Entry, resolve_video
 from introspect_jax.flow import codec
 
@@ -224,21 +224,31 @@ def train_batches(
     *,
     start_step: int,
     total_steps: int,
+    rows: Sequence[int] | None = None,
     workers: int = 2,
     prefetch: int = 2,
 ) -> Iterator[dict[str, np.ndarray]]:
     """Batches of steps ``start_step .. total_steps - 1`` (step s holds examples s*B .. s*B+B-1).
 
     Args:
-      sampler: the example function (its ``slots`` give the batch size B).
+      sampler: the example function (its ``slots`` give the global batch size B).
+      rows: the rows of each global batch this process reads (None = all; see
+        :func:`introspect_jax.data.loader.step_batches`).
       workers: grain worker processes (0 = threads in this process).
       prefetch: batches each worker keeps ready.
     Yields:
-      ``{"flow": uint8 (B, c, c, 2L), "label": int32 (B,), "head": int32 (B,)}``.
+      ``{"flow": uint8 (b, c, c, 2L), "label": int32 (b,), "head": int32 (b,)}``, b = the
+      number of rows (B in a single process).
     """
-    bs = len(sampler.slots)
-    ds = grain.MapDataset.range(start_step * bs, total_steps * bs).map(sampler)
-    return iterate(ds.batch(bs, drop_remainder=True), workers=workers, prefetch=prefetch)
+    return step_batches(
+        sampler,
+        start_step=start_step,
+        total_steps=total_steps,
+        global_batch=len(sampler.slots),
+        rows=rows,
+        workers=workers,
+        prefetch=prefetch,
+    )
 
 
 class EvalReader:

@@ -10,6 +10,13 @@ Resume: a video whose folder holds a valid marker is skipped; a folder without o
 killed while writing it) is emptied and redone. A video that cannot be decoded (or has fewer
 than 2 frames) is reported by name and the others go on; the failures are printed at the end
 and written to ``<out>/failures.json`` (an empty list when none).
+
+Several processes (every process calls it with the same arguments, the store on a filesystem
+they share): the videos still to do are split between them
+(:func:`introspect_jax.train.parallel.process_share`), each process writes only its own video
+folders, and the report (done / skipped / failed) is gathered, so every process returns the
+report of the whole store and process 0 writes ``failures.json``. The store is the one a single
+process writes, file for file; resume works the same.
 """
 
 from __future__ import annotations
@@ -244,9 +251,12 @@ def extract_flow_store(
       progress: show a tqdm progress bar.
 
     Returns:
-      An :class:`ExtractReport`; failed videos are listed there, in ``<out>/failures.json``,
-      and in the summary printed at the end. Failures do not stop the other videos.
+      An :class:`ExtractReport` of the whole store (in every process of a multi-process run);
+      failed videos are listed there, in ``<out>/failures.json``, and in the summary printed
+      at the end. Failures do not stop the other videos.
     """
+    from introspect_jax.train import parallel
+
     config = ExtractConfig() if config is None else config
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -259,33 +269,38 @@ def extract_flow_store(
             report.skipped.append(src.key)
         else:
             todo.append(src)
-    bar = tqdm(
-        total=len(sources),
+    parallel.barrier("flow store: scanned")  # every process splits the same list
+    mine = parallel.process_share(todo)
+    bar = tqdm(  # in several processes: process 0's share
+        total=len(report.skipped) + len(mine),
         initial=len(report.skipped),
         unit="video",
-        disable=not progress,
+        disable=not (progress and parallel.is_main_process()),
         desc="flow",
         file=sys.stderr,
     )
-    for src, frames, err in _decoded(todo, config):
+    failed: dict[str, str] = {}
+    for src, frames, err in _decoded(mine, config):
         if err is None:
             try:
                 _write_video_flows(frames, out_dir / src.key, src, config)
             except Exception as e:  # noqa: BLE001 - reported per video
                 err = e
-        if err is None:
-            report.done.append(src.key)
-        else:
+        if err is not None:
             where = str(src.path or src.key)
             msg = str(err) if where in str(err) else f"{where}: {err}"
-            report.failed[src.key] = f"{type(err).__name__}: {msg}"
+            failed[src.key] = f"{type(err).__name__}: {msg}"
             tqdm.write(f"FAILED {src.key}: {msg}", file=sys.stderr)
-        bar.set_postfix(failed=len(report.failed))
+        bar.set_postfix(failed=len(failed))
         bar.update(1)
     bar.close()
+    for part in parallel.gather_objects(failed):  # every process's failures (and a barrier)
+        report.failed.update(part)
+    report.done = [s.key for s in todo if s.key not in report.failed]
     report.seconds = time.perf_counter() - t0
-    failures = [{"video": k, "error": v} for k, v in sorted(report.failed.items())]
-    (out_dir / FAILURES_FILE).write_text(json.dumps(failures, indent=1))
+    if parallel.is_main_process():
+        failures = [{"video": k, "error": v} for k, v in sorted(report.failed.items())]
+        (out_dir / FAILURES_FILE).write_text(json.dumps(failures, indent=1))
     return report
 
 

@@ -195,6 +195,19 @@ def _folds(names: Sequence[str], k: int) -> list[list[str]]:
     return [list(f) for f in np.array_split(np.asarray(names, dtype=object), k)]
 
 
+def _target_plan(system: str, train_names: list[str], all_names: list[str], cfg):
+    """Which estimator (fitted on which sequences) makes each sequence's targets: a list of
+    ``(fitted_on, sequences)``, ``fitted_on`` None for the VO (nothing to fit)."""
+    if system == "vo":
+        return [(None, list(all_names))]
+    folds = _folds(train_names, cfg.crossfit_folds) if cfg.crossfit_folds > 1 else []
+    plan = [([n for n in train_names if n not in f], f) for f in folds if len(f) < len(train_names)]
+    done_train = {n for _, f in plan for n in f}
+    rest = [n for n in all_names if n not in train_names]  # validation
+    plan.append((train_names, rest + [n for n in train_names if n not in done_train]))
+    return plan
+
+
 def build_targets(
     train: Sequence,
     val: Sequence,
@@ -205,66 +218,77 @@ def build_targets(
 ) -> dict[str, dict[str, dict[str, np.ndarray]]]:
     """Runs every perception system once per sequence (cached) and returns the targets.
 
+    In a run of several processes every process calls it with the same arguments: the missing
+    target files are split between them (:func:`introspect_jax.train.parallel.process_share`;
+    the estimators they need are fitted first, each by one process), each process writes only
+    its own files, and after a barrier every process reads the complete cache. Resume is per
+    file, as in one process.
+
     Args:
       train, val: the training and validation sequences (contiguous split by sequence).
       cache_dir: cache root (``targets/<system>/<sequence>.npz``, fitted estimators in
-        ``estimators/<system>/<fold>``).
+        ``estimators/<system>/<fold>``), on a filesystem all processes share.
     Returns:
       ``{system: {sequence name: targets}}`` (keys of :func:`sequence_targets`) with
       ``seconds_per_frame`` (a 0-d array) added.
     """
     from tqdm.auto import tqdm
 
+    from introspect_jax.train import parallel
+
+    progress = progress and parallel.is_main_process()
     cache = Path(cache_dir)
     paths, _ = trajectory_library(cfg.library)
     seqs = {s.name: s for s in [*train, *val]}
     if len(seqs) != len(train) + len(val):
         raise ValueError("sequence names must be unique across train and val")
-    stereo: dict[str, np.ndarray] = {}
-    out: dict[str, dict[str, dict[str, np.ndarray]]] = {}
     train_names = [s.name for s in train]
-    for system in cfg.systems:
-        out[system] = {}
-        # Which estimator (fitted on which sequences) produces each sequence's targets.
-        if system == "vo":
-            plan = [(None, list(seqs))]
-        else:
-            folds = _folds(train_names, cfg.crossfit_folds) if cfg.crossfit_folds > 1 else []
-            plan = [
-                ([n for n in train_names if n not in f], f)
-                for f in folds
-                if len(f) < len(train_names)
-            ]
-            done_train = {n for _, f in plan for n in f}
-            plan.append(
-                (
-                    train_names,
-                    [s.name for s in val] + [n for n in train_names if n not in done_train],
-                )
-            )
+    plans = {s: _target_plan(s, train_names, list(seqs), cfg) for s in cfg.systems}
+    # The missing files, (system, fitted on, sequence): the same list in every process.
+    todo = []
+    for system, plan in plans.items():
         settings = _target_settings(system, cfg)
         for fit_on, targets_for in plan:
-            todo = [
-                n
+            todo += [
+                (system, fit_on, n)
                 for n in targets_for
                 if not _cached(_target_file(cache, system, n), settings, fit_on)
             ]
-            if todo:
-                est = _estimator(system, cfg, fit_on, seqs, cache, progress=progress)
-                for name in tqdm(todo, desc=f"targets {system}", disable=not progress, leave=False):
-                    seq = seqs[name]
-                    res = est.run(seq, progress=False)
-                    if name not in stereo:
-                        stereo[name] = _stereo(seq)
-                    t = sequence_targets(res, stereo[name], np.asarray(seq.K), paths, cfg)
-                    meta = {
-                        "system": system,
-                        "sequence": name,
-                        "fitted_on": fit_on,
-                        "seconds_per_frame": res.seconds_per_frame,
-                        "settings": settings,
-                    }
-                    _save_targets(_target_file(cache, system, name), t, meta)
+    parallel.barrier("targets: scanned")  # nobody writes before every process has looked
+    fits = []
+    for system, fit_on, _ in todo:
+        if fit_on is not None and (system, fit_on) not in fits:
+            fits.append((system, fit_on))
+    for system, fit_on in parallel.process_share(fits):
+        _estimator(system, cfg, fit_on, seqs, cache, progress=progress)  # fitted and saved
+    parallel.barrier("targets: estimators")
+    stereo: dict[str, np.ndarray] = {}
+    current, est = None, None
+    for system, fit_on, name in tqdm(
+        parallel.process_share(todo), desc="targets", disable=not progress, leave=False
+    ):
+        if current != (system, fit_on):
+            est = None  # the previous estimator goes first
+            current = (system, fit_on)
+            est = _estimator(system, cfg, fit_on, seqs, cache, progress=progress)
+        seq = seqs[name]
+        res = est.run(seq, progress=False)
+        if name not in stereo:
+            stereo[name] = _stereo(seq)
+        t = sequence_targets(res, stereo[name], np.asarray(seq.K), paths, cfg)
+        meta = {
+            "system": system,
+            "sequence": name,
+            "fitted_on": fit_on,
+            "seconds_per_frame": res.seconds_per_frame,
+            "settings": _target_settings(system, cfg),
+        }
+        _save_targets(_target_file(cache, system, name), t, meta)
+    parallel.barrier("targets: written")
+    out: dict[str, dict[str, dict[str, np.ndarray]]] = {}
+    for system, plan in plans.items():
+        out[system] = {}
+        for _, targets_for in plan:
             for name in targets_for:
                 t, meta = load_targets(_target_file(cache, system, name))
                 if len(t["failure"]) != len(seqs[name]):

@@ -18,6 +18,11 @@
 
 Run folder: ``metrics.json``, ``efr.png``, ``tb/``, ``metrics.jsonl``, the checkpoints,
 ``introspector.*``, ``cache/`` (targets, fitted estimators, flow store).
+
+Several processes (:mod:`introspect_jax.train.parallel`; every process runs the same call, the
+run folder and data on a shared filesystem): process 0 writes the built-in forest, the targets
+and flows are split between the processes, each trains on its rows of every global batch, and
+every process evaluates on its copy of the parameters; process 0 writes the outputs.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ import numpy as np
 
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.data.formats import read_sequence
-from introspect_jax.data.loader import iterate
+from introspect_jax.data.loader import iterate, step_batches
 from introspect_jax.introspection import dataset as D
 from introspect_jax.introspection import metrics as M
 from introspect_jax.introspection import model as IM
@@ -51,10 +56,11 @@ from introspect_jax.models.weights import (
 )
 from introspect_jax.perception.depth_cnn import DepthCNNConfig
 from introspect_jax.perception.patch_regression import PatchRegressionConfig
+from introspect_jax.train import parallel
 from introspect_jax.train.loop import LoopConfig, train_loop
 from introspect_jax.train.optim import OptimConfig, make_optimizer
 from introspect_jax.train.state import TrainState
-from introspect_jax.world.dataset import DatasetConfig, write_dataset
+from introspect_jax.world.dataset import DatasetConfig, sequence_entries, write_dataset
 
 INTROSPECTOR_FILE = "introspector.msgpack"
 INTROSPECTOR_META = "introspector.json"
@@ -183,11 +189,16 @@ def preset(name: str) -> IntrospectionConfig:
 
 
 def builtin_sequences(data_root: str | os.PathLike, cfg: IntrospectionConfig, *, progress=True):
-    """Writes (or reuses) the built-in forest dataset; returns ``(train, val)`` sequences."""
+    """Writes (or reuses) the built-in forest dataset; returns ``(train, val)`` sequences.
+
+    Process 0 writes it; the others wait for it, then read it."""
     root = Path(data_root)
-    info = write_dataset(root, cfg.forest, progress=progress)
-    train = [read_sequence(root / e["name"]) for e in info["sequences"] if e["split"] == "train"]
-    val = [read_sequence(root / e["name"]) for e in info["sequences"] if e["split"] == "val"]
+    if parallel.is_main_process():
+        write_dataset(root, cfg.forest, progress=progress)
+    parallel.barrier("forest dataset")
+    entries = sequence_entries(cfg.forest)
+    train = [read_sequence(root / e["name"]) for e in entries if e["split"] == "train"]
+    val = [read_sequence(root / e["name"]) for e in entries if e["split"] == "val"]
     return train, val
 
 
@@ -383,6 +394,7 @@ def run_introspection(
         reported and the temporal stack starts from scratch).
     """
     t0 = time.perf_counter()
+    progress = progress and parallel.is_main_process()
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     if (train_sequences is None) != (val_sequences is None):
@@ -453,13 +465,15 @@ def run_introspection(
     )
     sampler = RandomFrames(train_reader, cfg.loop.seed, flip=cfg.flip)
 
-    def batches(start: int):
-        import grain
-
-        bs = cfg.loop.batch_size
-        ds = grain.MapDataset.range(start * bs, cfg.loop.total_steps * bs).map(sampler)
-        return iterate(
-            ds.batch(bs, drop_remainder=True), workers=cfg.workers, prefetch=cfg.prefetch
+    def batches(start: int):  # this process's rows of every global batch
+        return step_batches(
+            sampler,
+            start_step=start,
+            total_steps=cfg.loop.total_steps,
+            global_batch=cfg.loop.batch_size,
+            rows=parallel.batch_rows(cfg.loop.batch_size),
+            workers=cfg.workers,
+            prefetch=cfg.prefetch,
         )
 
     state: TrainState = train_loop(
@@ -508,13 +522,6 @@ def run_introspection(
         )
         results["systems"][s] = summary
         preds[s] = np.stack([ours[:, k], soft[:, k], conf, errors["task"], errors["depth"]], -1)
-    np.savez(
-        workdir / "predictions.npz",
-        columns=np.asarray(["score", "softmax", "confidence", "task_error", "depth_error"]),
-        sequences=np.asarray([val_sequences[r.sequence].name for r in val_reader.refs]),
-        frames=np.asarray([r.frame for r in val_reader.refs]),
-        **preds,
-    )
     spf = {
         # The median over sequences: the first run at an image size includes compilation.
         s: float(
@@ -532,6 +539,15 @@ def run_introspection(
     results["val_frames"] = len(val_reader.refs)
     results["steps"] = int(state.step)
     results["seconds"] = time.perf_counter() - t0
+    if not parallel.is_main_process():  # every process evaluates (same numbers); 0 writes
+        return results
+    np.savez(
+        workdir / "predictions.npz",
+        columns=np.asarray(["score", "softmax", "confidence", "task_error", "depth_error"]),
+        sequences=np.asarray([val_sequences[r.sequence].name for r in val_reader.refs]),
+        frames=np.asarray([r.frame for r in val_reader.refs]),
+        **preds,
+    )
 
     from introspect_jax.introspection.plots import plot_efr
 

@@ -9,6 +9,12 @@ Layout of a run folder ``workdir``::
 init function), after checking that the saved config agrees with the current one on the keys
 that fix the shapes (by default ``model``) and that every parameter has the saved shape; a
 mismatch raises :class:`CheckpointMismatchError` naming the folder and the first differences.
+
+Several processes: every process makes the ``Checkpointer`` and calls ``save`` / ``restore``
+at the same steps (orbax coordinates them: each array is written once, the config by process
+0), on a folder all processes share. ``restore`` puts every array onto the sharding of its
+abstract leaf (``introspect_jax.train.parallel.shard_state``), so a run saved by N processes
+resumes on any number of devices.
 """
 
 from __future__ import annotations

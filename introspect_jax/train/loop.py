@@ -10,7 +10,17 @@ Safety: the step reports whether loss and gradients were finite; the loop folds 
 device every step (no host sync) and checks it before every log, evaluation and checkpoint. A
 non-finite loss raises :class:`NonFiniteLossError` naming the step window and the last good
 checkpoint, which is never overwritten with the bad state. A ``KeyboardInterrupt`` saves the
-current (finite) state before it propagates, so no work is lost.
+current (finite) state before it propagates, so no work is lost (in a single process; the
+processes of a multi-process run need not stop at the same step, so they resume from the last
+periodic checkpoint).
+
+Devices and hosts (:mod:`introspect_jax.train.parallel`): the step runs on a mesh over all
+devices, the state replicated and every batch sharded on ``"data"``; it is the same code on one
+device, on N devices of one host and on several processes. ``batches(start_step)`` yields, in
+each process, that process's rows of every global batch (``parallel.batch_rows(
+loop.batch_size)``: all of them in a single process), which the loop assembles into the global
+batch. Checkpoints are saved and restored by every process together (orbax), straight onto the
+mesh; only process 0 writes ``config.json``, TensorBoard, ``metrics.jsonl`` and shows the bar.
 """
 
 from __future__ import annotations
@@ -25,6 +35,7 @@ import jax.numpy as jnp
 import optax
 
 from introspect_jax.configs import Config
+from introspect_jax.train import parallel
 from introspect_jax.train.checkpoint import Checkpointer
 from introspect_jax.train.metrics import MetricsWriter
 from introspect_jax.train.state import TrainState
@@ -36,7 +47,8 @@ class LoopConfig(Config):
     """Length, logging, evaluation and checkpointing of a training run."""
 
     total_steps: int = 1000  # number of optimiser updates
-    batch_size: int = 32  # examples per step (all devices together)
+    batch_size: int = 32  # examples per step, all devices and processes together (the global
+    # batch: a multiple of the device count; each device gets batch_size / devices)
     log_every: int = 50  # steps between metric writes
     eval_every: int = 500  # steps between evaluations (0 = only at the end)
     checkpoint_every: int = 500  # steps between checkpoints (and one at the end)
@@ -69,23 +81,31 @@ def train_loop(
       init_fn: ``key -> params``.
       loss_fn: ``(params, batch, key, *, train) -> (loss, metrics)``.
       optimizer: an optax transformation.
-      batches: ``start_step -> iterator`` of batches from that step on.
-      eval_fn: ``state -> metrics`` run every ``loop.eval_every`` steps and at the end.
+      batches: ``start_step -> iterator`` of batches from that step on: this process's rows
+        (``parallel.batch_rows(loop.batch_size)``) of each global batch, NumPy or JAX arrays.
+      eval_fn: ``state -> metrics`` run every ``loop.eval_every`` steps and at the end, in every
+        process, on the process-local copy of the (replicated) state.
       config: the experiment's whole config, saved as ``config.json`` and with every checkpoint
         (its ``model`` entry must match to resume).
     Returns:
-      The final :class:`TrainState`.
+      The final :class:`TrainState`, replicated on the mesh (``jax.device_get`` gives NumPy).
     Raises:
       NonFiniteLossError: on a NaN/inf loss or gradient (the last good checkpoint is kept).
       CheckpointMismatchError: ``workdir`` holds a checkpoint of another model.
+      ValueError: ``loop.batch_size`` does not divide by the number of devices.
     """
     workdir = os.fspath(workdir)
-    os.makedirs(workdir, exist_ok=True)
+    mesh = parallel.data_mesh()
+    parallel.local_batch_size(loop.batch_size, mesh)  # fails early, naming loop.batch_size
+    main = parallel.is_main_process()
     cfg_dict = config.to_dict() if config is not None else {"loop": loop.to_dict()}
-    with open(os.path.join(workdir, "config.json"), "w", encoding="utf-8") as f:
-        f.write(config.to_json() if config is not None else loop.to_json())
+    if main:
+        os.makedirs(workdir, exist_ok=True)
+        with open(os.path.join(workdir, "config.json"), "w", encoding="utf-8") as f:
+            f.write(config.to_json() if config is not None else loop.to_json())
 
     init_key, step_key = jax.random.split(jax.random.PRNGKey(loop.seed))
+    step_key = jax.device_put(step_key, parallel.replicated(mesh))
     create = lambda k: TrainState.create(init_fn(k), optimizer)
     ckpt = Checkpointer(
         workdir,
@@ -95,13 +115,13 @@ def train_loop(
     )
     start = ckpt.latest_step()
     if start is not None:
-        state = ckpt.restore(jax.eval_shape(create, init_key))
+        state = ckpt.restore(parallel.shard_state(jax.eval_shape(create, init_key), mesh))
         start = int(state.step)
     else:
-        state = jax.jit(create)(init_key)
+        state = jax.jit(create, out_shardings=parallel.replicated(mesh))(init_key)
         start = 0
 
-    train_step = make_train_step(loss_fn, optimizer)
+    train_step = make_train_step(loss_fn, optimizer, mesh=mesh)
     writer = MetricsWriter(
         workdir,
         total_steps=loop.total_steps,
@@ -109,6 +129,7 @@ def train_loop(
         examples_per_step=loop.batch_size,
         progress=progress,
         desc=desc,
+        enabled=main,
     )
     last_good = start if ckpt.latest_step() is not None else None
     window_start = start
@@ -129,7 +150,7 @@ def train_loop(
     try:
         data = batches(start)
         while step < loop.total_steps:
-            batch = next(data)
+            batch = parallel.host_batch_to_global(next(data), mesh, loop.batch_size)
             state, metrics = train_step(state, batch, step_key)
             finite = finite * metrics["finite"]
             step += 1
@@ -146,11 +167,11 @@ def train_loop(
             if do_log or last:
                 writer.write(step, {k: v for k, v in metrics.items() if k != "finite"})
             if do_eval:
-                writer.write(step, eval_fn(state), prefix="eval")
+                writer.write(step, eval_fn(parallel.local_copy(state)), prefix="eval")
             if do_ckpt and ckpt.save(step, state, force=last):
                 last_good = step
     except KeyboardInterrupt:
-        if step > start and float(finite) >= 1.0:
+        if step > start and jax.process_count() == 1 and float(finite) >= 1.0:
             ckpt.save(step, state, force=True)
         raise
     except StopIteration as e:

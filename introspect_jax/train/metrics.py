@@ -23,6 +23,8 @@ class MetricsWriter:
       initial_step: the step the loop starts at (after a resume).
       examples_per_step: for the throughput shown on the bar (examples/s).
       progress: show the tqdm bar (off in tests).
+      enabled: False writes nothing and shows no bar (the processes other than 0 of a
+        multi-process run); ``write`` still returns the values.
     """
 
     def __init__(
@@ -34,16 +36,20 @@ class MetricsWriter:
         examples_per_step: int = 1,
         progress: bool = True,
         desc: str = "train",
+        enabled: bool = True,
     ):
-        workdir = os.fspath(workdir)
-        os.makedirs(workdir, exist_ok=True)
-        self._tb = SummaryWriter(os.path.join(workdir, "tb"))
-        self._jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a", encoding="utf-8")  # noqa: SIM115
+        self.enabled = bool(enabled)
+        self._tb = self._jsonl = None
+        if self.enabled:
+            workdir = os.fspath(workdir)
+            os.makedirs(workdir, exist_ok=True)
+            self._tb = SummaryWriter(os.path.join(workdir, "tb"))
+            self._jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a", encoding="utf-8")  # noqa: SIM115
         self._bar = tqdm.tqdm(
             total=total_steps,
             initial=initial_step,
             desc=desc,
-            disable=not progress,
+            disable=not (progress and self.enabled),
             dynamic_ncols=True,
         )
         self._examples = examples_per_step
@@ -53,6 +59,8 @@ class MetricsWriter:
     def write(self, step: int, scalars: Mapping[str, Any], *, prefix: str = "train") -> dict:
         """Writes ``scalars`` at ``step`` under ``prefix/`` and returns them as floats."""
         values = {k: float(np.asarray(v)) for k, v in scalars.items()}
+        if not self.enabled:
+            return values
         for k, v in values.items():
             self._tb.add_scalar(f"{prefix}/{k}", v, step)
         record = {"step": int(step), "prefix": prefix, "time": time.time(), **values}
@@ -74,8 +82,9 @@ class MetricsWriter:
 
     def close(self) -> None:
         self._bar.close()
-        self._tb.close()
-        self._jsonl.close()
+        if self.enabled:
+            self._tb.close()
+            self._jsonl.close()
 
 
 def _jsonable(v: Any) -> Any:

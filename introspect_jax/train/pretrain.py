@@ -21,6 +21,11 @@ training videos are drawn uniformly with replacement, not in epochs (each exampl
 function of its index, which makes resumption exact); the paper preset's schedule is
 Simonyan's (SGD with momentum 0.9, lr 1e-2, x0.1 every 30K steps, 80K steps, batch 256,
 dropout 0.9 on fc6/fc7 of the temporal net).
+
+Several processes (:mod:`introspect_jax.train.parallel`; every process runs the same call, the
+data and run folder on a shared filesystem): process 0 writes the built-in clips, the flow
+extraction is split between the processes, each reads its rows of every global batch, every
+process evaluates on its copy of the parameters, and process 0 writes the outputs.
 """
 
 from __future__ import annotations
@@ -55,6 +60,7 @@ from introspect_jax.models.alexnet import (
     tiny_stack,
 )
 from introspect_jax.models.weights import save_temporal_stack
+from introspect_jax.train import parallel
 from introspect_jax.train.loop import LoopConfig, train_loop
 from introspect_jax.train.optim import OptimConfig, make_optimizer
 from introspect_jax.train.state import TrainState
@@ -310,8 +316,14 @@ def load_splits(name: str, paths: DatasetPaths, split: int):
 
 
 def builtin_paths(data_root: str | os.PathLike, cfg: PretrainConfig, *, progress=True):
-    """Writes (or reuses) the built-in action dataset; its :class:`DatasetPaths` per dataset."""
-    p = write_builtin_actions(Path(data_root) / "builtin_actions", cfg.builtin, progress=progress)
+    """Writes (or reuses) the built-in action dataset; its :class:`DatasetPaths` per dataset.
+
+    Process 0 writes it; the others wait, then find it written."""
+    root = Path(data_root) / "builtin_actions"
+    if parallel.is_main_process():
+        write_builtin_actions(root, cfg.builtin, progress=progress)
+    parallel.barrier("builtin actions")
+    p = write_builtin_actions(root, cfg.builtin, progress=False)
     return {
         "ucf101": DatasetPaths(str(p["ucf101_videos"]), str(p["ucf101_splits"])),
         "hmdb51": DatasetPaths(str(p["hmdb51_videos"]), str(p["hmdb51_splits"])),
@@ -340,6 +352,7 @@ def run_pretraining(
       data_root: where built-in data and the default flow store go.
     """
     t0 = time.perf_counter()
+    progress = progress and parallel.is_main_process()
     builtin = datasets is None
     if builtin:
         datasets = builtin_paths(data_root, cfg, progress=progress)
@@ -391,11 +404,12 @@ def run_pretraining(
         x = jnp.zeros((1, crop, crop, 2 * L), jnp.float32)
         return model.init(key, x)["params"]
 
-    def batches(start: int):
+    def batches(start: int):  # this process's rows of every global batch
         return action_clips.train_batches(
             sampler,
             start_step=start,
             total_steps=cfg.loop.total_steps,
+            rows=parallel.batch_rows(cfg.loop.batch_size),
             workers=cfg.workers,
             prefetch=cfg.prefetch,
         )
@@ -421,7 +435,11 @@ def run_pretraining(
         desc="pretrain",
     )
     if not last_eval:  # resumed at the end: evaluate once
-        eval_fn(state)
+        eval_fn(parallel.local_copy(state))
+    chance = {f"{n}/chance_top1": 1.0 / c for n, c in heads}
+    result = {**last_eval, **chance, "seconds": time.perf_counter() - t0}
+    if not parallel.is_main_process():  # process 0 writes the outputs
+        return state, result
     meta = {
         "stack": cfg.model.stack.to_dict(),
         "image_size": crop,
@@ -435,8 +453,6 @@ def run_pretraining(
         "eval": last_eval,
     }
     save_temporal_stack(workdir, jax.device_get(state.params["temporal"]), meta)
-    chance = {f"{n}/chance_top1": 1.0 / c for n, c in heads}
-    result = {**last_eval, **chance, "seconds": time.perf_counter() - t0}
     with open(os.path.join(workdir, "eval.json"), "w", encoding="utf-8") as f:
         json.dump(result, f, indent=2, sort_keys=True)
     return state, result

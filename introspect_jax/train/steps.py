@@ -9,6 +9,11 @@ key; the step folds in ``state.step`` so that dropout differs per step and a res
 exactly. ``make_eval_step`` returns ``eval_step(state, batch) -> metrics`` (no dropout, no key,
 nothing donated: the state lives on). The undecorated pure functions are reachable as
 ``fn.__wrapped__`` for composing them in one's own jitted code.
+
+Given a ``mesh`` (:func:`introspect_jax.train.parallel.data_mesh`), the train step is jitted
+with explicit shardings: state, key and metrics replicated, the batch sharded on ``"data"``.
+The code of the step does not change: the mean over the sharded batch makes XLA insert the
+all-reduce of the gradient, and the fixed shardings make it compile once.
 """
 
 from __future__ import annotations
@@ -19,19 +24,33 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import optax
+from jax.sharding import Mesh
 
+from introspect_jax.train import parallel
 from introspect_jax.train.state import TrainState
 
 LossFn = Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
 
 
 def make_train_step(
-    loss_fn: LossFn, optimizer: optax.GradientTransformation, *, jit: bool = True
+    loss_fn: LossFn,
+    optimizer: optax.GradientTransformation,
+    *,
+    jit: bool = True,
+    mesh: Mesh | None = None,
 ) -> Callable[[TrainState, Any, jax.Array], tuple[TrainState, dict[str, jax.Array]]]:
     """Builds ``train_step(state, batch, key) -> (state, metrics)``.
 
     ``metrics`` holds the loss function's metrics plus ``loss``, ``grad_norm``,
     ``learning_rate``-free counters, and ``finite`` (1.0 when loss and gradients are finite).
+
+    Args:
+      loss_fn: see the module docstring.
+      optimizer: an optax transformation.
+      jit: jit the step (state donated); False gives the pure function.
+      mesh: a data mesh: state and key replicated on it, the batch (global ``jax.Array``, see
+        :func:`~introspect_jax.train.parallel.host_batch_to_global`) sharded on ``"data"``,
+        metrics replicated. None: wherever the inputs are (one device).
     """
 
     def train_step(state: TrainState, batch: Any, key: jax.Array):
@@ -54,7 +73,17 @@ def make_train_step(
         new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state)
         return new_state, metrics
 
-    return jax.jit(train_step, donate_argnums=(0,)) if jit else train_step
+    if not jit:
+        return train_step
+    if mesh is None:
+        return jax.jit(train_step, donate_argnums=(0,))
+    repl, data = parallel.replicated(mesh), parallel.batch_sharding(mesh)
+    return jax.jit(
+        train_step,
+        in_shardings=(repl, data, repl),
+        out_shardings=(repl, repl),
+        donate_argnums=(0,),
+    )
 
 
 def make_eval_step(

@@ -22,6 +22,7 @@ from introspect_jax.configs import Config, check_preset
 from introspect_jax.data import synthetic_motion
 from introspect_jax.models.alexnet import TwoStackAlexNet, TwoStackConfig, two_stack_preset
 from introspect_jax.models.weights import load_imagenet_weights, merge_stack_params
+from introspect_jax.train import parallel
 from introspect_jax.train.loop import LoopConfig, train_loop
 from introspect_jax.train.optim import OptimConfig, make_optimizer
 from introspect_jax.train.state import TrainState
@@ -131,9 +132,11 @@ def train_two_stack(
     seed = cfg.loop.seed
 
     def batches(start: int) -> Iterator[dict]:
+        rows = parallel.batch_rows(bs)  # this process's rows of each global batch
         step = start
         while True:
-            yield synthetic_motion.batch_for_step(seed, step, batch_size=bs, size=s, length=L)
+            batch = synthetic_motion.batch_for_step(seed, step, batch_size=bs, size=s, length=L)
+            yield batch if len(rows) == bs else jax.tree.map(lambda x: x[rows], batch)
             step += 1
 
     eval_step = make_eval_step(metrics_fn)
@@ -170,5 +173,5 @@ def train_two_stack(
         desc="two-stack",
     )
     if not last_eval:  # resumed at the end: evaluate once
-        eval_fn(state)
+        eval_fn(parallel.local_copy(state))
     return state, dict(last_eval)

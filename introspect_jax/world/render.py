@@ -40,7 +40,7 @@ from introspect_jax.world.forest import Forest, ForestConfig
 SKY, GROUND, TRUNK, CROWN, BUSH = 0, 1, 2, 3, 4
 SURFACE_NAMES = ("sky", "ground", "trunk", "crown", "bush")
 _HI = jax.lax.Precision.HIGHEST
-_INF = jnp.float32(np.inf)
+_INF = np.float32(np.inf)  # NumPy: no JAX work at import (jax.distributed comes first)
 
 
 @dataclasses.dataclass(frozen=True)
