@@ -28,7 +28,12 @@ import numpy as np
 
 from introspect_jax.data.sequence import InMemorySequence
 from introspect_jax.introspection.online import Introspector
-from introspect_jax.introspection.train import INTROSPECTOR_FILE, IntrospectionConfig, preset
+from introspect_jax.introspection.train import (
+    INTROSPECTOR_FILE,
+    IntrospectionConfig,
+    preset,
+    timing_table,
+)
 from introspect_jax.perception.base import load_perception, make_perception
 
 
@@ -93,21 +98,9 @@ def main(argv=None) -> list[tuple[str, float]]:
         est.run(seq, progress=False)  # warm-up (compilation)
         rows.append((f"perception: {system}", est.run(seq, progress=False).seconds_per_frame))
     rows.append(("confidence baseline = perception + mean variance", float("nan")))
-    S, L = cfg.model.image_size, cfg.model.flow_length
-    batch = {
-        "frame": np.zeros((1, S, S, 3), np.uint8),
-        "flow": np.full((1, S, S, 2 * L), 128, np.uint8),
-    }
-    fwd = jax.jit(lambda prm, b: intro._forward(prm["net"], b, None, False))
-    rows.append(("introspection: network + regressors", _best(lambda: fwd(intro.params, batch))))
-    from introspect_jax.flow.tv_l1 import tvl1
-
-    w, h = cfg.data.flow_size
-    a = np.random.default_rng(0).random((h, w)).astype(np.float32)
-    tv = jax.jit(lambda x, y: tvl1(x, y, config=cfg.data.extract.tvl1))
-    rows.append(
-        ("introspection: TV-L1 flow of the new frame", _best(lambda: tv(a, np.roll(a, 1, 1))))
-    )
+    t = timing_table(intro.params, intro._forward, cfg, {})  # what train_introspection records
+    rows.append(("introspection: network + regressors", t["introspection_network_s"]))
+    rows.append(("introspection: TV-L1 flow of the new frame", t["introspection_flow_s"]))
     frames = [seq.rgb(i) for i in range(len(seq))]
     intro.reset()
     intro.update(frames[0])
@@ -118,6 +111,7 @@ def main(argv=None) -> list[tuple[str, float]]:
         intro.update(f)
         ts.append(time.perf_counter() - t0)
     rows.append(("introspection: Introspector.update (one jitted call)", float(np.median(ts))))
+    (w, h), S, L = cfg.data.flow_size, cfg.model.image_size, cfg.model.flow_length
     print(
         f"\n{seq.name}: {seq.image_size[0]}x{seq.image_size[1]} frames, flow {w}x{h}, network "
         f"{S}x{S}, L={L}; {jax.devices()[0].device_kind}, {os.cpu_count()} CPUs"
@@ -126,16 +120,6 @@ def main(argv=None) -> list[tuple[str, float]]:
     for name, sec in rows:
         print(f"{name:58s} {sec * 1e3:9.1f}" if np.isfinite(sec) else f"{name:58s} {'':>9s}")
     return rows
-
-
-def _best(fn, reps: int = 7) -> float:
-    jax.block_until_ready(fn())
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
 
 
 def _untrained(cfg: IntrospectionConfig) -> Introspector:

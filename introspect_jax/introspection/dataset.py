@@ -244,15 +244,15 @@ def build_targets(
         raise ValueError("sequence names must be unique across train and val")
     train_names = [s.name for s in train]
     plans = {s: _target_plan(s, train_names, list(seqs), cfg) for s in cfg.systems}
+    settings = {s: _target_settings(s, cfg) for s in cfg.systems}
     # The missing files, (system, fitted on, sequence): the same list in every process.
     todo = []
     for system, plan in plans.items():
-        settings = _target_settings(system, cfg)
         for fit_on, targets_for in plan:
             todo += [
                 (system, fit_on, n)
                 for n in targets_for
-                if not _cached(_target_file(cache, system, n), settings, fit_on)
+                if not _cached(_target_file(cache, system, n), settings[system], fit_on)
             ]
     parallel.barrier("targets: scanned")  # nobody writes before every process has looked
     fits = []
@@ -281,7 +281,7 @@ def build_targets(
             "sequence": name,
             "fitted_on": fit_on,
             "seconds_per_frame": res.seconds_per_frame,
-            "settings": _target_settings(system, cfg),
+            "settings": settings[system],
         }
         _save_targets(_target_file(cache, system, name), t, meta)
     parallel.barrier("targets: written")

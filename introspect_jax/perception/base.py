@@ -19,6 +19,7 @@ images on the device, and the parameter files (flax msgpack + JSON config beside
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -85,6 +86,74 @@ class NotFittedError(RuntimeError):
 
 class PerceptionFileError(ValueError):
     """A parameter or config file is missing, unreadable or does not match the estimator."""
+
+
+class LearnedPerception:
+    """What the learned estimators share: parameters fitted (``fit``) or loaded (``load``),
+    then ``run`` over sequences in batches with one jitted inference function.
+
+    A subclass sets ``name``, ``infer`` (the module-level jitted ``infer(params, rgb, *, cfg,
+    size) -> (idepth, var)``, a staticmethod), and defines ``fit`` and ``_abstract_params``
+    (the parameter tree's shapes, the restore target of ``load``).
+    """
+
+    name: str
+    infer: Any
+
+    def __init__(self, config: Config):
+        self.config = config
+        self.params = None
+        self._device_params = None
+
+    @property
+    def fitted(self) -> bool:
+        return self.params is not None
+
+    def _set_params(self, params) -> None:
+        self.params = params
+        self._device_params = None
+
+    def _check_fitted(self):
+        if self.params is None:
+            raise NotFittedError(f"{self.name}: call fit(train_sequences) or load(path) before run")
+
+    def _abstract_params(self):
+        raise NotImplementedError
+
+    def infer_fn(self, size: tuple[int, int]):
+        """``rgb float32 (B, H, W, 3) -> (idepth (B, H, W), var (B, H, W))``, jitted.
+
+        ``size`` is the sequence's (width, height); outputs are masked (see ``mask_output``).
+        The jitted function is shared by every estimator of an equal config (a reloaded model
+        does not recompile).
+        """
+        self._check_fitted()
+        if self._device_params is None:
+            self._device_params = jax.device_put(self.params)
+        return functools.partial(
+            type(self).infer, self._device_params, cfg=self.config, size=tuple(size)
+        )
+
+    def run(self, sequence: Sequence, *, progress: bool = True) -> PerceptionOutput:
+        """Predicts inverse depth and variance for every frame of ``sequence``.
+
+        Returns:
+          :class:`PerceptionOutput` at the sequence's image size.
+        """
+        fn = self.infer_fn(tuple(sequence.image_size))
+        return run_batched(
+            fn, sequence, batch=self.config.infer_batch, progress=progress, desc=self.name
+        )
+
+    def save(self, path) -> str:
+        """Writes ``path/params.msgpack`` and ``path/config.json``; returns the folder."""
+        self._check_fitted()
+        return save_params(path, self.name, self.config, self.params)
+
+    def load(self, path):
+        """Loads parameters saved with the same config (else a ``PerceptionFileError``)."""
+        self._set_params(load_params(path, self.name, self.config, self._abstract_params()))
+        return self
 
 
 # ---------------------------------------------------------------------------------------------

@@ -53,14 +53,10 @@ from introspect_jax.models.depth_cnn import (
 )
 from introspect_jax.perception.base import (
     FitInfo,
-    NotFittedError,
-    PerceptionOutput,
+    LearnedPerception,
     gather_training_frames,
-    load_params,
     mask_output,
     resize_images,
-    run_batched,
-    save_params,
     upsample_maps,
 )
 from introspect_jax.train.steps import make_train_step
@@ -137,23 +133,18 @@ def infer(params, rgb: jax.Array, *, cfg: DepthCNNConfig, size: tuple[int, int])
     return mask_output(mean, var, min_depth=cfg.min_depth, max_depth=cfg.max_depth)
 
 
-class DepthCNNPerception:
+class DepthCNNPerception(LearnedPerception):
     """The depth CNN as a :class:`~introspect_jax.perception.base.Perception`.
 
     ``fit(train_sequences)`` (or ``load(path)``) first, then ``run(sequence)``.
     """
 
     name = "depth_cnn"
+    infer = staticmethod(infer)
 
     def __init__(self, config: DepthCNNConfig | None = None):
-        self.config = config if config is not None else DepthCNNConfig()
-        self.params = None
+        super().__init__(config if config is not None else DepthCNNConfig())
         self.model = build_model(self.config)
-        self._device_params = None
-
-    @property
-    def fitted(self) -> bool:
-        return self.params is not None
 
     def _abstract_params(self):
         w, h = self.config.internal_size
@@ -222,8 +213,7 @@ class DepthCNNPerception:
                     raise FloatingPointError(f"depth_cnn fit: non-finite loss at step {i + 1}")
                 if progress:
                     it.set_postfix(loss=f"{loss:.3f}", mae=f"{float(m['mae']):.4f}")
-        self.params = jax.device_get(state.params)
-        self._device_params = None
+        self._set_params(jax.device_get(state.params))
         return FitInfo(
             seconds=time.perf_counter() - t0,
             num_frames=len(rgb),
@@ -235,44 +225,6 @@ class DepthCNNPerception:
                 "compiles": step_fn._cache_size(),
             },
         )
-
-    def _check_fitted(self):
-        if self.params is None:
-            raise NotFittedError("depth_cnn: call fit(train_sequences) or load(path) before run")
-
-    def infer_fn(self, size: tuple[int, int]):
-        """``rgb float32 (B, H, W, 3) -> (idepth (B, H, W), var (B, H, W))``, jitted.
-
-        ``size`` is the sequence's (width, height); outputs are masked (see the module doc).
-        The jitted function is shared by every estimator of an equal config (a reloaded model
-        does not recompile).
-        """
-        self._check_fitted()
-        if self._device_params is None:
-            self._device_params = jax.device_put(self.params)
-        return functools.partial(infer, self._device_params, cfg=self.config, size=tuple(size))
-
-    def run(self, sequence: Sequence, *, progress: bool = True) -> PerceptionOutput:
-        """Predicts inverse depth and variance for every frame of ``sequence``.
-
-        Returns:
-          :class:`PerceptionOutput` at the sequence's image size.
-        """
-        fn = self.infer_fn(tuple(sequence.image_size))
-        return run_batched(
-            fn, sequence, batch=self.config.infer_batch, progress=progress, desc="depth_cnn"
-        )
-
-    def save(self, path) -> str:
-        """Writes ``path/params.msgpack`` and ``path/config.json``; returns the folder."""
-        self._check_fitted()
-        return save_params(path, self.name, self.config, self.params)
-
-    def load(self, path) -> DepthCNNPerception:
-        """Loads parameters saved with the same config (else a ``PerceptionFileError``)."""
-        self.params = load_params(path, self.name, self.config, self._abstract_params())
-        self._device_params = None
-        return self
 
 
 __all__ = ["DepthCNNConfig", "DepthCNNPerception"]

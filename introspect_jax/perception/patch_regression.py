@@ -58,14 +58,10 @@ from introspect_jax.configs import Config
 from introspect_jax.data.sequence import Sequence
 from introspect_jax.perception.base import (
     FitInfo,
-    NotFittedError,
-    PerceptionOutput,
+    LearnedPerception,
     gather_training_frames,
-    load_params,
     mask_output,
     resize_images,
-    run_batched,
-    save_params,
     upsample_maps,
 )
 
@@ -478,22 +474,17 @@ def infer(params, rgb: jax.Array, *, cfg: PatchRegressionConfig, size: tuple[int
     return mask_output(mean, var, min_depth=cfg.min_depth, max_depth=cfg.max_depth)
 
 
-class PatchRegressionPerception:
+class PatchRegressionPerception(LearnedPerception):
     """The patch-feature RFF ridge regressor as a :class:`~introspect_jax.perception.base.Perception`.
 
     ``fit(train_sequences)`` (or ``load(path)``) first, then ``run(sequence)``.
     """
 
     name = "patch_regression"
+    infer = staticmethod(infer)
 
     def __init__(self, config: PatchRegressionConfig | None = None):
-        self.config = config if config is not None else PatchRegressionConfig()
-        self.params = None
-        self._device_params = None
-
-    @property
-    def fitted(self) -> bool:
-        return self.params is not None
+        super().__init__(config if config is not None else PatchRegressionConfig())
 
     def features(self, rgb: jax.Array) -> jax.Array:
         """Patch features of a batch: float32 (N, H, W, 3) -> (N, gh, gw, F) (resized first)."""
@@ -566,8 +557,7 @@ class PatchRegressionPerception:
         params = jax.device_get(params)
         if not all(np.all(np.isfinite(v)) for v in params.values()):
             raise FloatingPointError("patch_regression fit: non-finite coefficients")
-        self.params = params
-        self._device_params = None
+        self._set_params(params)
         return FitInfo(
             seconds=time.perf_counter() - t0,
             num_frames=m,
@@ -578,40 +568,6 @@ class PatchRegressionPerception:
                 "sources": sources,
             },
         )
-
-    def _check_fitted(self):
-        if self.params is None:
-            raise NotFittedError(
-                "patch_regression: call fit(train_sequences) or load(path) before run"
-            )
-
-    def infer_fn(self, size: tuple[int, int]):
-        """``rgb float32 (B, H, W, 3) -> (idepth (B, H, W), var (B, H, W))``, jitted.
-
-        The jitted function is shared by every estimator of an equal config.
-        """
-        self._check_fitted()
-        if self._device_params is None:
-            self._device_params = jax.device_put(self.params)
-        return functools.partial(infer, self._device_params, cfg=self.config, size=tuple(size))
-
-    def run(self, sequence: Sequence, *, progress: bool = True) -> PerceptionOutput:
-        """Predicts inverse depth and variance for every frame of ``sequence``."""
-        fn = self.infer_fn(tuple(sequence.image_size))
-        return run_batched(
-            fn, sequence, batch=self.config.infer_batch, progress=progress, desc="patch_regression"
-        )
-
-    def save(self, path) -> str:
-        """Writes ``path/params.msgpack`` and ``path/config.json``; returns the folder."""
-        self._check_fitted()
-        return save_params(path, self.name, self.config, self.params)
-
-    def load(self, path) -> PatchRegressionPerception:
-        """Loads parameters saved with the same config (else a ``PerceptionFileError``)."""
-        self.params = load_params(path, self.name, self.config, self._abstract_params())
-        self._device_params = None
-        return self
 
 
 __all__ = [

@@ -49,6 +49,7 @@ from introspect_jax.world.render import (
     stereo_poses,
     view_renderer,
 )
+from introspect_jax.world.simulate import check_image_size
 from introspect_jax.world.stereo import StereoConfig, sgbm_depth
 
 
@@ -92,16 +93,6 @@ def _exposure_next(cfg: EffectsConfig):
     return jax.jit(lambda b, g: auto_exposure_gains(b, cfg, initial_gain=g))
 
 
-def _check_size(image_size) -> tuple[int, int]:
-    try:
-        w, h = (int(x) for x in image_size)
-    except (TypeError, ValueError):
-        raise ValueError(f"image_size must be (width, height), got {image_size!r}") from None
-    if w < 32 or h < 24:
-        raise ValueError(f"image_size must be at least 32x24 (the VO's pyramid), got {(w, h)}")
-    return w, h
-
-
 class FlightCamera:
     """Renders frames of ``forest`` at given poses with the camera effects (module docstring).
 
@@ -126,7 +117,7 @@ class FlightCamera:
         stereo: StereoConfig | None = None,
         seed: int = 0,
     ):
-        self.image_size = _check_size(image_size)
+        self.image_size = check_image_size(image_size, (32, 24), " (the VO's pyramid)")
         self.render_cfg = render or RenderConfig()
         self.effects = effects or EffectsConfig()
         self.stereo_cfg = stereo or StereoConfig()

@@ -103,13 +103,17 @@ class Plan:
         }
 
 
-def _check_size(image_size) -> tuple[int, int]:
+def check_image_size(image_size, minimum=(16, 16), why: str = "") -> tuple[int, int]:
+    """``image_size`` as ``(width, height)`` ints, at least ``minimum`` (a ValueError naming
+    the argument otherwise; ``why`` says what needs the minimum)."""
     try:
         w, h = (int(x) for x in image_size)
     except (TypeError, ValueError):
         raise ValueError(f"image_size must be (width, height), got {image_size!r}") from None
-    if w < 16 or h < 16:
-        raise ValueError(f"image_size must be at least 16x16, got {(w, h)}")
+    if w < minimum[0] or h < minimum[1]:
+        raise ValueError(
+            f"image_size must be at least {minimum[0]}x{minimum[1]}{why}, got {(w, h)}"
+        )
     return w, h
 
 
@@ -128,7 +132,7 @@ def plan_sequence(
     :func:`simulate_sequence`."""
     if int(num_frames) < 1:
         raise ValueError(f"num_frames must be >= 1, got {num_frames}")
-    size = _check_size(image_size)
+    size = check_image_size(image_size)
     fcfg = resolve_forest_config(forest)
     ecfg = effects if effects is not None else EffectsConfig()
     flcfg = flight if flight is not None else FlightConfig()
