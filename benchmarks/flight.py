@@ -23,8 +23,8 @@ from pathlib import Path
 
 import jax
 
+from introspect_jax.runs.fly import untrained_introspector
 from introspect_jax.sim import ClosedLoopConfig, fly_closed_loop, make_world
-from introspect_jax.sim.experiment import untrained_introspector
 
 
 def main(argv=None) -> list[tuple[str, dict]]:
@@ -39,7 +39,7 @@ def main(argv=None) -> list[tuple[str, dict]]:
     except ValueError:
         p.error(f"--size: expected WIDTHxHEIGHT, got {args.size!r}")
     from introspect_jax.introspection.online import Introspector
-    from introspect_jax.introspection.train import INTROSPECTOR_FILE
+    from introspect_jax.runs.introspection import INTROSPECTOR_FILE
 
     if (Path(args.run) / INTROSPECTOR_FILE).is_file():
         intro, which = Introspector.load(args.run, system="vo"), args.run

@@ -28,13 +28,13 @@ import numpy as np
 
 from introspect_jax.data.sequence import InMemorySequence
 from introspect_jax.introspection.online import Introspector
-from introspect_jax.introspection.train import (
+from introspect_jax.perception.registry import load_perception, make_perception
+from introspect_jax.runs.introspection import (
     INTROSPECTOR_FILE,
     IntrospectionConfig,
     preset,
     timing_table,
 )
-from introspect_jax.perception.base import load_perception, make_perception
 
 
 def _sequence(cfg: IntrospectionConfig, frames: int, data_root: Path):

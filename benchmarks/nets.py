@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from introspect_jax.models.alexnet import TwoStackAlexNet, two_stack_preset
+from introspect_jax.runs.two_stack import classification_fns
 from introspect_jax.train import OptimConfig, TrainState, make_optimizer, make_train_step
-from introspect_jax.train.two_stack import classification_fns
 
 
 def _median_time(fn, iters: int) -> float:

@@ -6,7 +6,7 @@
 
 Times the train step of ``train_introspection.py`` (the two-stack AlexNet with the softmax on
 the failure classes, Adam, the config's size) exactly as the loop runs it
-(:mod:`introspect_jax.train.parallel`): the host batch assembled into a global array sharded on
+(:mod:`introspect_jax.parallel`): the host batch assembled into a global array sharded on
 ``"data"`` (``host_batch_to_global``), the step jitted once with the state replicated and the
 gradient all-reduced. Every setting runs in its own process, because a process's device count
 is fixed when JAX starts: on CPU 1 and 2 devices are forced host devices
@@ -41,10 +41,10 @@ def _build(config: str, global_batch: int):
     """State, jitted step, mesh and this process's host batch of the introspection run."""
     import jax
 
+    from introspect_jax import parallel
     from introspect_jax.introspection import model as IM
-    from introspect_jax.introspection.train import make_init_fn, preset
     from introspect_jax.models.alexnet import TwoStackAlexNet
-    from introspect_jax.train import parallel
+    from introspect_jax.runs.introspection import make_init_fn, preset
     from introspect_jax.train.optim import make_optimizer
     from introspect_jax.train.state import TrainState
     from introspect_jax.train.steps import make_train_step
@@ -82,7 +82,7 @@ def child(args) -> dict:
     """One setting: times the step in this process (joined to the others, if any)."""
     import jax
 
-    from introspect_jax.train import parallel
+    from introspect_jax import parallel
 
     parallel.initialize(args.coordinator_address, args.num_processes, args.process_id)
     cfg, state, step, mesh, local = _build(args.config, args.batch)
@@ -175,7 +175,7 @@ def main(argv=None) -> list[dict]:
         print("RESULT " + json.dumps(child(args)), flush=True)
         return []
 
-    from introspect_jax.introspection.train import preset
+    from introspect_jax.runs.introspection import preset
 
     platform, available = _probe()
     gpu = platform == "gpu"

@@ -33,14 +33,14 @@ import numpy as np
 from introspect_jax.data import action_clips
 from introspect_jax.flow import codec
 from introspect_jax.models.alexnet import MultiHeadTemporal
-from introspect_jax.train.optim import make_optimizer
-from introspect_jax.train.pretrain import (
+from introspect_jax.runs.pretrain import (
     DEFAULT_DATA_ROOT,
     builtin_paths,
     load_splits,
     make_loss_fn,
     preset,
 )
+from introspect_jax.train.optim import make_optimizer
 from introspect_jax.train.state import TrainState
 from introspect_jax.train.steps import make_train_step
 

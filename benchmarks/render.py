@@ -26,10 +26,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from introspect_jax.data.stereo import sgbm_depth
 from introspect_jax.world.effects import EffectsConfig, batched_camera
 from introspect_jax.world.render import RenderConfig, make_scene, stereo_poses, view_renderer
 from introspect_jax.world.simulate import iter_simulation, plan_sequence
-from introspect_jax.world.stereo import sgbm_depth
 
 _CPU: list[float] = []  # CPU seconds (all threads) of the last _time call's median run
 

@@ -22,12 +22,8 @@ import jax
 
 from introspect_jax.cli import add_distributed_args, init_distributed
 from introspect_jax.configs import override
-from introspect_jax.flow.extract import (
-    ExtractConfig,
-    demo_sequences,
-    extract_flow_store,
-    open_sequences,
-)
+from introspect_jax.data.flow_store import ExtractConfig, demo_sequences, extract_flow_store
+from introspect_jax.data.formats import open_sequences
 
 
 def main(argv: list[str] | None = None) -> int:

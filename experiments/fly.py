@@ -24,7 +24,7 @@ import sys
 import time
 
 from introspect_jax.cli import add_config_args, default_workdir, resolve_config
-from introspect_jax.sim.experiment import FlyConfig, preset, run_flights, table
+from introspect_jax.runs.fly import FlyConfig, preset, run_flights, table
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -29,7 +29,7 @@ from introspect_jax.cli import (
     init_distributed,
     resolve_config,
 )
-from introspect_jax.train.pretrain import (
+from introspect_jax.runs.pretrain import (
     DEFAULT_DATA_ROOT,
     DatasetPaths,
     PretrainConfig,

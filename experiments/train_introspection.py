@@ -30,18 +30,18 @@ from introspect_jax.cli import (
     init_distributed,
     resolve_config,
 )
-from introspect_jax.introspection.train import (
+from introspect_jax.models.weights import TEMPORAL_STACK_FILE, WeightFileError
+from introspect_jax.runs.introspection import (
     IntrospectionConfig,
     preset,
     run_introspection,
     summary_table,
     temporal_init,
 )
-from introspect_jax.models.weights import TEMPORAL_STACK_FILE, WeightFileError
 
 
 def _sequences(parser, flag: str, paths: list[str]):
-    from introspect_jax.flow.extract import open_sequences
+    from introspect_jax.data.formats import open_sequences
 
     try:
         return open_sequences(paths)

@@ -21,7 +21,7 @@ from introspect_jax.cli import (
     init_distributed,
     resolve_config,
 )
-from introspect_jax.train.two_stack import TwoStackTrainConfig, preset, train_two_stack
+from introspect_jax.runs.two_stack import TwoStackTrainConfig, preset, train_two_stack
 
 
 def main(argv: list[str] | None = None) -> dict:

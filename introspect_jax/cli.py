@@ -1,7 +1,7 @@
 """Shared command-line plumbing of the experiment scripts: presets, ``--set``, work dirs, and
 the flags that join a multi-process run (``--coordinator-address``, ``--num-processes``,
 ``--process-id``; each falls back to ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` /
-``JAX_PROCESS_ID``, then to SLURM's variables, see :mod:`introspect_jax.train.parallel`)."""
+``JAX_PROCESS_ID``, then to SLURM's variables, see :mod:`introspect_jax.parallel`)."""
 
 from __future__ import annotations
 
@@ -65,7 +65,7 @@ def add_distributed_args(parser: argparse.ArgumentParser) -> None:
 def init_distributed(args: argparse.Namespace) -> bool:
     """Joins the multi-process run the flags (or the environment) ask for, before any JAX
     work; returns whether there are several processes. A bad setting exits naming it."""
-    from introspect_jax.train import parallel
+    from introspect_jax import parallel
 
     try:
         return parallel.initialize(args.coordinator_address, args.num_processes, args.process_id)

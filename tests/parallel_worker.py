@@ -59,8 +59,9 @@ def optimizer():
 
 def train(workdir: str, steps: int):
     """Trains to ``steps`` (resuming from ``workdir``); returns the final state on the host."""
+    from introspect_jax import parallel
     from introspect_jax.data.loader import step_batches
-    from introspect_jax.train import LoopConfig, parallel, train_loop
+    from introspect_jax.train import LoopConfig, train_loop
 
     loop = LoopConfig(
         total_steps=steps, batch_size=BATCH, log_every=1, eval_every=0, checkpoint_every=3
@@ -90,7 +91,7 @@ def train(workdir: str, steps: int):
 
 def sequences():
     """The extraction test's clips: three short ones and one too short to have a flow."""
-    from introspect_jax.flow.extract import demo_sequences
+    from introspect_jax.data.flow_store import demo_sequences
 
     seqs = demo_sequences(num=3, frames=4, size=(48, 32))
     short = demo_sequences(num=1, frames=1, size=(48, 32), seed=1)[0]
@@ -99,7 +100,7 @@ def sequences():
 
 
 def extract(store: str):
-    from introspect_jax.flow.extract import ExtractConfig, extract_flow_store
+    from introspect_jax.data.flow_store import ExtractConfig, extract_flow_store
     from introspect_jax.flow.tv_l1 import TVL1Config
 
     cfg = ExtractConfig(

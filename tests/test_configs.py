@@ -4,7 +4,7 @@ import pytest
 
 from introspect_jax.configs import override
 from introspect_jax.models.alexnet import StackConfig, TwoStackConfig
-from introspect_jax.train.two_stack import TwoStackTrainConfig, preset
+from introspect_jax.runs.two_stack import TwoStackTrainConfig, preset
 
 
 @pytest.mark.parametrize("name", ["smoke", "demo", "paper"])

@@ -12,9 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
+from introspect_jax.data.flow_store import ExtractConfig, demo_sequences, extract_flow_store
 from introspect_jax.data.video import VideoError, list_videos, read_video, video_info, write_video
 from introspect_jax.flow import codec
-from introspect_jax.flow.extract import ExtractConfig, demo_sequences, extract_flow_store
 from introspect_jax.flow.tv_l1 import TVL1Config
 
 REPO = Path(__file__).resolve().parents[1]

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from introspect_jax import sim
-from introspect_jax.sim import experiment as E
+from introspect_jax.runs import fly as E
+from introspect_jax.sim import intervals, records
 from introspect_jax.world.forest import Forest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -257,15 +258,15 @@ def test_poisson_interval_matches_the_chi_square_form():
     from scipy.stats import chi2
 
     for k in (0, 1, 3, 10, 40):
-        lo, hi = E.poisson_interval(k, 0.95)
+        lo, hi = intervals.poisson_interval(k, 0.95)
         ref_lo = 0.0 if k == 0 else chi2.ppf(0.025, 2 * k) / 2
         np.testing.assert_allclose([lo, hi], [ref_lo, chi2.ppf(0.975, 2 * k + 2) / 2], rtol=1e-6)
-    d = E.distance_per_intervention(100.0, 4)
+    d = intervals.distance_per_intervention(100.0, 4)
     assert d["estimate"] == 25.0 and d["lo"] < 25.0 < d["hi"]
-    z = E.distance_per_intervention(100.0, 0)
+    z = intervals.distance_per_intervention(100.0, 0)
     assert z["estimate"] is None and z["hi"] is None
     np.testing.assert_allclose(z["lo"], 100.0 / 3.6889, rtol=1e-4)
-    lo, hi = E.bootstrap_interval([10.0, 30.0, 20.0], [1, 1, 0], resamples=500)
+    lo, hi = intervals.bootstrap_interval([10.0, 30.0, 20.0], [1, 1, 0], resamples=500)
     assert lo is not None and lo <= 30.0 and (hi is None or hi >= 20.0)
 
 
@@ -294,7 +295,7 @@ def test_fly_script_runs_end_to_end_and_resumes(tmp_path):
         (tmp_path / "flights" / "vo_introspection_high_density_s0.json").read_text()
     )
     assert len(flight["log"]["position"]) == CFG.num_frames
-    assert E.load_strips(tmp_path / "flights" / "vo_introspection_high_density_s0.json",
+    assert records.load_strips(tmp_path / "flights" / "vo_introspection_high_density_s0.json",
                          "alert", 0)["frames"].dtype == np.uint8  # fmt: skip
     # Run again: every flight is found finished; changing the loop re-flies what it changes.
     again = mod.main(args)

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import scipy.ndimage
 
-from introspect_jax.data.sequence import rgb_to_grey
 from introspect_jax.flow import tv_l1 as tvl1_mod
 from introspect_jax.flow.compute import _tvl1_batch_jit, compute_flow, tvl1_pairs
 from introspect_jax.flow.tv_l1 import (
@@ -19,6 +18,7 @@ from introspect_jax.flow.tv_l1 import (
     tvl1_batch,
 )
 from introspect_jax.flow.warp import sample_clamped, warp_image
+from introspect_jax.image import rgb_to_grey
 
 H, W = 96, 128
 tvl1_jit = jax.jit(tvl1, static_argnames="config")

@@ -10,7 +10,7 @@ from introspect_jax.data.sequence import InMemorySequence
 from introspect_jax.flow import codec
 from introspect_jax.introspection import dataset as D
 from introspect_jax.introspection import model as IM
-from introspect_jax.perception.base import PerceptionOutput
+from introspect_jax.perception.interface import PerceptionOutput
 from introspect_jax.planning.collision import CollisionConfig, label_depth
 from introspect_jax.planning.library import trajectory_library
 
@@ -285,9 +285,9 @@ def test_composed_eval_step_equals_its_parts(smoke_run):
     from introspect_jax.introspection.metrics import confidence_baseline
     from introspect_jax.introspection.steps import make_eval_step, window_batch
     from introspect_jax.introspection.targets import idepth_error
-    from introspect_jax.introspection.train import IntrospectionConfig
     from introspect_jax.models import regressor as hinge
     from introspect_jax.models.alexnet import TwoStackAlexNet
+    from introspect_jax.runs.introspection import IntrospectionConfig
     from introspect_jax.vo.mapping import DepthMap, project_map
     from introspect_jax.vo.tracking import align
 
@@ -351,8 +351,8 @@ def test_composed_eval_step_equals_its_parts(smoke_run):
 def test_imagenet_and_temporal_weights_land_in_the_network(tmp_path):
     from test_weights import _write_caffe_npy
 
-    from introspect_jax.introspection.train import make_init_fn, preset
     from introspect_jax.models.alexnet import CONV_NAMES, AlexNetStack, TwoStackAlexNet
+    from introspect_jax.runs.introspection import make_init_fn, preset
 
     cfg = preset("smoke")
     cfg = cfg.replace(model=cfg.model.replace(num_classes=9))

@@ -29,7 +29,7 @@ from introspect_jax.perception import (
     make_perception,
 )
 from introspect_jax.perception import patch_regression as pr
-from introspect_jax.perception.base import downsample_idepth
+from introspect_jax.perception.learned import downsample_idepth
 
 # ---------------------------------------------------------------------------------------------
 # Independent references.
@@ -380,7 +380,7 @@ def test_save_load_round_trip_and_mismatch_errors(forests, fitted, tmp_path):
 
 def test_shape_mismatch_in_a_parameter_file_is_named(fitted, tmp_path):
     est, _ = fitted["patch_regression"]
-    from introspect_jax.perception.base import save_params
+    from introspect_jax.perception.files import save_params
 
     bad = dict(est.params, coef=np.zeros(3, np.float32))
     save_params(tmp_path, est.name, est.config, bad)

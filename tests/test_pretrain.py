@@ -13,7 +13,7 @@ from introspect_jax.data import action_clips
 from introspect_jax.flow import codec
 from introspect_jax.models.alexnet import MultiHeadConfig, MultiHeadTemporal, tiny_stack
 from introspect_jax.models.weights import WeightFileError, load_temporal_stack
-from introspect_jax.train import pretrain
+from introspect_jax.runs import pretrain
 
 L = 3
 

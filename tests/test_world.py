@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from introspect_jax.data.sequence import InMemorySequence, Sequence
+from introspect_jax.data.stereo import StereoConfig, sgbm_depth
 from introspect_jax.world import (
     EffectsConfig,
     FlightConfig,
@@ -23,7 +24,6 @@ from introspect_jax.world import effects as fx
 from introspect_jax.world.flight import camera_pose, camera_velocities, so3_log
 from introspect_jax.world.forest import clear_around_path, point_segment_distance
 from introspect_jax.world.render import BUSH, CROWN, GROUND, SKY, TRUNK, make_scene, stereo_poses
-from introspect_jax.world.stereo import StereoConfig, sgbm_depth
 
 SIZE = (96, 72)
 RCFG = RenderConfig(max_trees=8, max_bushes=4)

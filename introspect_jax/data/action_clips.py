@@ -4,7 +4,7 @@ The pipeline of ``experiments/pretrain_flow.py`` (Simonyan & Zisserman 2014, mul
 
 1. :func:`prepare_videos` turns a split list (``load_ucf101_split`` / ``load_hmdb51_split``)
    into :class:`ActionVideo` records whose flows are in the flow store, running the flow
-   extractor (:func:`introspect_jax.flow.extract.extract_flow_store`) on the videos not yet
+   extractor (:func:`introspect_jax.data.flow_store.extract_flow_store`) on the videos not yet
    extracted: the first run extracts, later runs (and a killed run, restarted) reuse every
    complete video folder. Videos the extractor cannot read are reported by name and left out.
 2. :class:`ClipSampler` makes training example ``i`` (a pure function of ``(seed, i)``, so a
@@ -21,7 +21,7 @@ The pipeline of ``experiments/pretrain_flow.py`` (Simonyan & Zisserman 2014, mul
 Everything stays uint8 on the host (the stored grey levels, 4x smaller than float32): the
 flip is exact there (mirror the columns, ``q_x -> 255 - q_x`` negates the x-flow exactly, see
 ``introspect_jax.flow.codec``), and the device dequantises and subtracts the mean flow of every
-channel (:func:`introspect_jax.train.pretrain.prepare_stacks`).
+channel (:func:`introspect_jax.runs.pretrain.prepare_stacks`).
 """
 
 from __future__ import annotations
@@ -91,12 +91,12 @@ def prepare_videos(
       video_root: folder of the videos the list's relative paths point into.
       entries: ``(relative_video_path, label)`` pairs (missing videos already dropped).
       store_dir: this dataset's flow store (one folder per video).
-      extract_config: :class:`~introspect_jax.flow.extract.ExtractConfig` (None = defaults).
+      extract_config: :class:`~introspect_jax.data.flow_store.ExtractConfig` (None = defaults).
     Returns:
       The records, in the order of ``entries``; videos whose flows could not be made are
       left out, named on stderr (and in ``<store_dir>/failures.json``).
     """
-    from introspect_jax.flow.extract import extract_flow_store  # JAX: main process only
+    from introspect_jax.data.flow_store import extract_flow_store  # JAX: main process only
 
     root = Path(video_root)
     keyed: list[tuple[str, str, int]] = []

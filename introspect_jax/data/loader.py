@@ -14,7 +14,7 @@ grain's ``resource_tracker: There appear to be N leaked shared_memory objects`` 
 Training batches (:func:`step_batches`) follow one convention, so that the data of a step does
 not depend on how many processes read it: row ``r`` of step ``s``'s global batch of B is
 example ``s * B + r`` of the example function, and each process reads only its own rows
-(``introspect_jax.train.parallel.batch_rows``); a resumed run starts at ``s * B``.
+(``introspect_jax.parallel.batch_rows``); a resumed run starts at ``s * B``.
 """
 
 from __future__ import annotations

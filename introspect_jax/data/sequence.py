@@ -14,6 +14,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from introspect_jax.image import rgb_to_grey  # noqa: F401 - the shared convention, re-exported
+
 
 @runtime_checkable
 class Sequence(Protocol):
@@ -54,12 +56,6 @@ class Sequence(Protocol):
     def stereo_depth(self, i: int) -> np.ndarray | None:
         """Depth from the stereo pair (the paper's ground truth), float32 (H, W), or None."""
         ...
-
-
-def rgb_to_grey(rgb: np.ndarray) -> np.ndarray:
-    """BT.601 luma of float RGB (..., 3) -> (...), same dtype as OpenCV's ``COLOR_RGB2GRAY``."""
-    rgb = np.asarray(rgb, np.float32)
-    return (rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114).astype(np.float32)
 
 
 @dataclasses.dataclass

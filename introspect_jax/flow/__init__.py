@@ -8,7 +8,7 @@ Flow everywhere: float32 (H, W, 2), pixels, (dx, dy), from frame t to frame t + 
   ``farneback``.
 * ``introspect_jax.flow.stacking`` — flow / trajectory stacking, flips, crops.
 * ``introspect_jax.flow.codec`` — uint8 flow images (dense_flow layout), ``.flo``, cache folders.
-* ``introspect_jax.flow.extract`` — the resumable extractor behind ``experiments/extract_flow.py``.
+* ``introspect_jax.data.flow_store`` — the resumable extractor behind ``experiments/extract_flow.py``.
 """
 
 from introspect_jax.flow.compute import METHODS, compute_flow, tvl1_pairs

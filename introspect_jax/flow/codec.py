@@ -50,20 +50,53 @@ def quantisation_step(bound: float = DEFAULT_BOUND) -> float:
     return 2.0 * float(bound) / 255.0
 
 
+def _is_jax(x) -> bool:
+    import jax
+
+    return isinstance(x, jax.Array)
+
+
+def to_levels(flow, bound: float = DEFAULT_BOUND):
+    """float flow (..., 2) pixels -> the uint8 encoding's levels 0..255, still as float32:
+    clip to +-bound, map to 0..255, round half to even. NumPy or JAX (traceable) in and out.
+
+    The one definition of the quantisation: :func:`quantise` is this as uint8, the online
+    introspector stacks these levels as the flow store holds them.
+    """
+    if _is_jax(flow):
+        import jax.numpy as jnp
+
+        q = (jnp.clip(flow, -bound, bound) + bound) * (255.0 / (2.0 * bound))
+        return jnp.clip(jnp.round(q), 0.0, 255.0)
+    q = (np.clip(np.asarray(flow, np.float32), -bound, bound) + bound) * (255.0 / (2.0 * bound))
+    return np.clip(np.rint(q), 0, 255)
+
+
+def from_levels(q, bound: float = DEFAULT_BOUND):
+    """Levels (uint8, or float on the 0..255 scale) -> float32 flow in pixels:
+    ``q * 2 bound / 255 - bound``. NumPy or JAX (traceable) in and out; the inverse of
+    :func:`to_levels` up to its rounding (half a level, :func:`quantisation_step` / 2)."""
+    if _is_jax(q):
+        import jax.numpy as jnp
+
+        return jnp.asarray(q, jnp.float32) * (2.0 * bound / 255.0) - bound
+    return (np.asarray(q, np.float32) * (2.0 * bound / 255.0) - bound).astype(np.float32)
+
+
 def quantise(flow: np.ndarray, bound: float = DEFAULT_BOUND) -> np.ndarray:
-    """float flow (..., 2) pixels -> uint8 (..., 2): clip to +-bound, map to 0..255, round."""
+    """float flow (..., 2) pixels -> uint8 (..., 2): :func:`to_levels` as uint8, with the
+    input checked (a finite flow, a positive bound)."""
     if bound <= 0:
         raise ValueError(f"quantise: bound must be > 0, got {bound}")
     flow = np.asarray(flow, np.float32)
     if not np.all(np.isfinite(flow)):
         raise ValueError("quantise: flow holds NaN or infinite values")
-    q = (np.clip(flow, -bound, bound) + bound) * (255.0 / (2.0 * bound))
-    return np.clip(np.rint(q), 0, 255).astype(np.uint8)
+    return to_levels(flow, bound).astype(np.uint8)
 
 
-def dequantise(q: np.ndarray, bound: float = DEFAULT_BOUND) -> np.ndarray:
-    """uint8 (...) -> float32 (...) pixels: ``q * 2 bound / 255 - bound``."""
-    return (np.asarray(q, np.float32) * (2.0 * bound / 255.0) - bound).astype(np.float32)
+def dequantise(q, bound: float = DEFAULT_BOUND):
+    """uint8 (...) -> float32 (...) pixels: :func:`from_levels` (NumPy or JAX)."""
+    return from_levels(q, bound)
 
 
 def flow_image_names(index: int, fmt: str = "jpg") -> tuple[str, str]:

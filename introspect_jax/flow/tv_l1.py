@@ -34,6 +34,7 @@ from jax.typing import ArrayLike
 
 from introspect_jax.configs import Config
 from introspect_jax.flow.warp import pixel_coordinates, sample_clamped
+from introspect_jax.image import rgb_to_grey
 
 _GRAD_IS_ZERO = 1e-10  # |grad I1|^2 below this (grey levels^2) counts as no gradient (IPOL)
 
@@ -86,15 +87,14 @@ class TVL1Config(Config):
 def to_grey(image: ArrayLike, name: str = "image") -> jax.Array:
     """(H, W) grey or (H, W, 3) RGB (float in [0, 1], or uint8) -> float32 (H, W) in [0, 1].
 
-    RGB is converted with BT.601 luma weights, as ``introspect_jax.data.sequence.rgb_to_grey``
-    (that one is NumPy, this one is traceable).
+    RGB is converted by :func:`introspect_jax.image.rgb_to_grey` (BT.601 luma), traceably.
     """
     image = jnp.asarray(image)
     if image.dtype == jnp.uint8:
         image = image.astype(jnp.float32) / 255.0
     image = image.astype(jnp.float32)
     if image.ndim == 3 and image.shape[-1] == 3:
-        image = image[..., 0] * 0.299 + image[..., 1] * 0.587 + image[..., 2] * 0.114
+        image = rgb_to_grey(image)
     elif image.ndim == 3 and image.shape[-1] == 1:
         image = image[..., 0]
     if image.ndim != 2:

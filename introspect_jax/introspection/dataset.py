@@ -18,7 +18,7 @@ sequences are cut into folds, and each fold's targets come from an estimator fit
 other folds, so the introspection model learns from out-of-sample failures, as it will meet
 them; the validation targets come from an estimator fitted on all training sequences.
 
-Flow comes from the flow store (:func:`introspect_jax.flow.extract.extract_flow_store` on the
+Flow comes from the flow store (:func:`introspect_jax.data.flow_store.extract_flow_store` on the
 sequences, frames resized to ``flow_size`` first), extracted once. The network's inputs are
 made on the host in grain workers (:class:`FrameReader`): the RGB frame resized to S x S and
 the L flows ending at the frame (flow j is from frame j-1 to frame j; the first frames repeat
@@ -38,15 +38,17 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from introspect_jax.configs import Config
+from introspect_jax.data.flow_store import ExtractConfig, extract_flow_store
 from introspect_jax.flow import codec
-from introspect_jax.flow.extract import ExtractConfig, extract_flow_store
-from introspect_jax.perception.base import PerceptionOutput, make_perception
+from introspect_jax.geometry.depth import safe_inverse
+from introspect_jax.image import resize_area
 from introspect_jax.perception.depth_cnn import DepthCNNConfig
+from introspect_jax.perception.interface import PerceptionOutput
 from introspect_jax.perception.patch_regression import PatchRegressionConfig
+from introspect_jax.perception.registry import make_perception
 from introspect_jax.planning.collision import CollisionConfig, label_depth_batch
 from introspect_jax.planning.library import LibraryConfig, trajectory_library
 from introspect_jax.vo.pipeline import VOConfig
@@ -101,9 +103,7 @@ class IntrospectionDataConfig(Config):
 
 def inverse_to_depth(idepth: np.ndarray) -> np.ndarray:
     """float32 depth (m, 0 where unknown) of an inverse-depth map (1/m, 0 where unknown)."""
-    idepth = np.asarray(idepth, np.float32)
-    ok = np.isfinite(idepth) & (idepth > 0)
-    return np.where(ok, 1.0 / np.where(ok, idepth, 1.0), 0.0).astype(np.float32)
+    return safe_inverse(np.asarray(idepth, np.float32)).astype(np.float32)
 
 
 def sequence_targets(
@@ -219,7 +219,7 @@ def build_targets(
     """Runs every perception system once per sequence (cached) and returns the targets.
 
     In a run of several processes every process calls it with the same arguments: the missing
-    target files are split between them (:func:`introspect_jax.train.parallel.process_share`;
+    target files are split between them (:func:`introspect_jax.parallel.process_share`;
     the estimators they need are fitted first, each by one process), each process writes only
     its own files, and after a barrier every process reads the complete cache. Resume is per
     file, as in one process.
@@ -234,7 +234,7 @@ def build_targets(
     """
     from tqdm.auto import tqdm
 
-    from introspect_jax.train import parallel
+    from introspect_jax import parallel
 
     progress = progress and parallel.is_main_process()
     cache = Path(cache_dir)
@@ -407,7 +407,7 @@ class FrameReader:
         seq = self.sequences[ref.sequence]
         S = self.size
         rgb = np.asarray(seq.rgb(ref.frame), np.float32)
-        frame = cv2.resize(rgb, (S, S), interpolation=cv2.INTER_AREA)
+        frame = resize_area(rgb, (S, S))
         frame = np.clip(np.rint(frame * 255.0), 0, 255).astype(np.uint8)
         q = codec.read_quantised_stack(
             self.store / seq.name,
@@ -421,17 +421,6 @@ class FrameReader:
             "failure": self.failure[index],
             "index": np.int32(index),
         }
-
-
-def resize_area(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """OpenCV area resize of (H, W, C) to (size[1], size[0], C) for any C (4 at a time)."""
-    parts = []
-    for c in range(0, img.shape[-1], 4):
-        r = cv2.resize(
-            np.ascontiguousarray(img[..., c : c + 4]), size, interpolation=cv2.INTER_AREA
-        )
-        parts.append(r if r.ndim == 3 else r[..., None])
-    return np.concatenate(parts, axis=-1)
 
 
 def frame_refs(sequences: Sequence) -> list[FrameRef]:

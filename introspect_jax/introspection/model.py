@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from introspect_jax.flow.codec import DEFAULT_BOUND
+from introspect_jax.flow.codec import DEFAULT_BOUND, from_levels
 from introspect_jax.flow.stacking import subtract_mean_displacement
 from introspect_jax.models import regressor as hinge
 from introspect_jax.models.alexnet import TwoStackAlexNet
@@ -81,7 +81,7 @@ def prepare_inputs(
         x = x - 0.5
     else:
         raise ValueError(f"normalisation must be one of {NORMALISATIONS}, got {normalisation!r}")
-    f = jnp.asarray(flow, jnp.float32) * (2.0 * bound / 255.0) - bound
+    f = from_levels(jnp.asarray(flow), bound)
     scale = jnp.tile(jnp.asarray(flow_scale, jnp.float32), f.shape[-1] // 2)
     return x, subtract_mean_displacement(f * scale.reshape((1,) * (f.ndim - 1) + (-1,)))
 
@@ -94,12 +94,18 @@ def init_regressors(systems: Sequence[str], dim: int) -> dict[str, dict[str, jax
 
 
 def make_forward(
-    model: TwoStackAlexNet, num_systems: int, num_bins: int, flow_scale, normalisation
+    model: TwoStackAlexNet,
+    num_systems: int,
+    num_bins: int,
+    flow_scale,
+    normalisation,
+    bound: float = DEFAULT_BOUND,
 ):
-    """``forward(net_params, batch, key, train) -> (logits (N, systems, bins), fc8 (N, d))``."""
+    """``forward(net_params, batch, key, train) -> (logits (N, systems, bins), fc8 (N, d))``;
+    ``bound`` is the flow store's quantisation bound (``IntrospectionDataConfig.extract.bound``)."""
 
     def forward(net_params, batch, key, train):
-        x, f = prepare_inputs(batch["frame"], batch["flow"], flow_scale, normalisation)
+        x, f = prepare_inputs(batch["frame"], batch["flow"], flow_scale, normalisation, bound)
         rngs = {"dropout": key} if train else {}
         logits, inter = model.apply({"params": net_params}, x, f, train=train, rngs=rngs)
         return logits.reshape((-1, num_systems, num_bins)), inter["fc8"]

@@ -1,18 +1,22 @@
 """The online introspector: a failure score for every new camera frame, for a robot's loop.
 
 ``Introspector.load(run_dir)`` reads a run's ``introspector.msgpack`` / ``.json`` (written by
-``train_introspection.py``). ``update(rgb)`` takes the newest frame and, in **one jitted call**,
+:func:`save_introspector` at the end of ``train_introspection.py``; this module owns the two
+file names). ``update(rgb)`` takes the newest frame and, in **one jitted call**,
 computes the TV-L1 flow from the previous frame (at the run's ``flow_size``), pushes it into the
 last-L flow buffer, builds the flow stack and the frame input exactly as in training, runs the
 two-stack network and every system's hinge regressor, and returns the scores; ``alert`` is
 ``score > threshold`` (default 0.5, the paper's) for the chosen system.
 
-Matching training: flows are quantised to the flow store's grey levels (uint8, +-20 px) before
-they are stacked, and the first frames repeat the first flow (as the dataset's stacks do);
-the frame is resized to S x S and rounded to 8-bit levels. Resizing uses
-``jax.image.resize`` (linear, antialiased) where the training data used OpenCV's area filter;
-the difference is a fraction of a grey level (tested). Before the first flow (frame 0) the
-score is computed on a zero flow stack.
+Matching training, through the functions training calls: the grey frame is
+:func:`introspect_jax.image.rgb_to_grey` resized to the flow size with
+:func:`introspect_jax.image.resize_area` (the flow store's extraction resizes so); flows are
+quantised to the flow store's grey levels (:func:`introspect_jax.flow.codec.to_levels`, uint8
+levels of +-``bound`` px) before they are stacked, and the first frames repeat the first flow (as
+the dataset's stacks do); the frame and the stack of levels are resized to S x S with
+``resize_area`` (OpenCV's ``INTER_AREA``, as the dataset's reader) and rounded to 8-bit levels.
+The network inputs equal the training pipeline's to within one grey level (tested on the same
+frames). Before the first flow (frame 0) the score is computed on a zero flow stack.
 
 The state (previous grey frame, flow buffer, frame count) is a pytree kept by the object;
 :meth:`Introspector.step_fn` exposes the pure jitted ``(state, rgb) -> (state, scores)`` for
@@ -30,26 +34,61 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from introspect_jax.flow.codec import DEFAULT_BOUND
+from introspect_jax.artifacts import ArtifactError, load_artifact, save_artifact
+from introspect_jax.flow.codec import to_levels
 from introspect_jax.flow.tv_l1 import tvl1
+from introspect_jax.image import resize_area, rgb_to_grey
 from introspect_jax.introspection import model as IM
+from introspect_jax.introspection.config import IntrospectionConfig
 from introspect_jax.models import regressor as hinge
 from introspect_jax.models.alexnet import TwoStackAlexNet
 
+INTROSPECTOR_FILE = "introspector.msgpack"
+INTROSPECTOR_META = "introspector.json"
+
 
 class IntrospectorState(NamedTuple):
-    """prev: float32 (h, w) grey at flow size; flows: float32 (L, h, w, 2) oldest first;
-    count: int32 frames seen."""
+    """prev: float32 (h, w) grey at flow size; flows: float32 (L, h, w, 2) oldest first, the
+    flow store's levels (0..255, see :func:`~introspect_jax.flow.codec.to_levels`); count:
+    int32 frames seen."""
 
     prev: jax.Array
     flows: jax.Array
     count: jax.Array
 
 
-def _quantised(flow: jax.Array, bound: float) -> jax.Array:
-    """The flow store's uint8 level of each component, as float (0..255)."""
-    q = (jnp.clip(flow, -bound, bound) + bound) * (255.0 / (2.0 * bound))
-    return jnp.clip(jnp.round(q), 0.0, 255.0)
+def save_introspector(workdir, net_params, regressors, cfg: IntrospectionConfig) -> Path:
+    """Writes the online model into ``workdir``: the network's parameters and every system's
+    regressor (``introspector.msgpack``) and the run's config (``introspector.json``)."""
+    tree = {
+        "net": net_params,
+        "regressors": {s: hinge.to_state(r) for s, r in regressors.items()},
+    }
+    return save_artifact(
+        workdir, tree, cfg.to_dict(), params_file=INTROSPECTOR_FILE, meta_file=INTROSPECTOR_META
+    )
+
+
+def has_introspector(run_dir: str | os.PathLike) -> bool:
+    """Whether ``run_dir`` holds a trained introspector (its parameter file)."""
+    return (Path(run_dir) / INTROSPECTOR_FILE).is_file()
+
+
+def read_introspector_config(run_dir: str | os.PathLike) -> IntrospectionConfig:
+    """The config of the introspector in ``run_dir`` (``introspector.json``).
+
+    Raises:
+      MissingArtifactError (a ``FileNotFoundError``) / ArtifactError: missing or unreadable,
+        naming the file.
+    """
+    from introspect_jax.artifacts import read_meta
+
+    mfile = Path(run_dir) / INTROSPECTOR_META
+    meta = read_meta(mfile, written_by="train with train_introspection.py")
+    try:
+        return IntrospectionConfig.from_dict(meta)
+    except (TypeError, ValueError) as e:
+        raise ArtifactError(f"{mfile}: not an introspection config ({e})") from e
 
 
 class Introspector:
@@ -58,7 +97,7 @@ class Introspector:
     Args:
       net_params: the two-stack network's parameters.
       regressors: ``{system: regressor}``.
-      config: the run's :class:`~introspect_jax.introspection.train.IntrospectionConfig`.
+      config: the run's :class:`~introspect_jax.introspection.config.IntrospectionConfig`.
       system: the system whose score raises ``alert`` (default: the run's first).
       threshold: alert threshold (default: the run's, 0.5).
     """
@@ -73,7 +112,12 @@ class Introspector:
         self.params = {"net": net_params, "regressors": dict(regressors)}
         model = TwoStackAlexNet(config.model)
         self._forward = IM.make_forward(
-            model, len(self.systems), config.num_bins, config.data.flow_scale, config.normalisation
+            model,
+            len(self.systems),
+            config.num_bins,
+            config.data.flow_scale,
+            config.normalisation,
+            config.data.extract.bound,
         )
         self._step = jax.jit(self._pure_step)
         self.state: IntrospectorState | None = None
@@ -81,30 +125,28 @@ class Introspector:
 
     @classmethod
     def load(cls, run_dir: str | os.PathLike, **kwargs) -> Introspector:
-        """Loads ``introspector.msgpack`` / ``introspector.json`` from a run folder."""
-        from flax import serialization
+        """Loads ``introspector.msgpack`` / ``introspector.json`` from a run folder.
 
-        from introspect_jax.introspection.train import (
-            INTROSPECTOR_FILE,
-            INTROSPECTOR_META,
-            IntrospectionConfig,
+        Raises:
+          MissingArtifactError (a ``FileNotFoundError``): a file is missing (named).
+          ArtifactError: unreadable files, or no regressor for a system of the run.
+        """
+        cfg = read_introspector_config(run_dir)
+        blob, _, pfile = load_artifact(
+            run_dir,
+            params_file=INTROSPECTOR_FILE,
+            meta_file=INTROSPECTOR_META,
+            written_by="train with train_introspection.py",
         )
-
-        run = Path(run_dir)
-        pfile, mfile = run / INTROSPECTOR_FILE, run / INTROSPECTOR_META
-        for f in (pfile, mfile):
-            if not f.is_file():
-                raise FileNotFoundError(f"{f} does not exist: train with train_introspection.py")
         try:
-            cfg = IntrospectionConfig.from_json(mfile.read_text())
-            blob = serialization.msgpack_restore(pfile.read_bytes())
-        except Exception as e:  # noqa: BLE001 - any decoding error, named
-            raise ValueError(f"introspector files in {run} are unreadable: {e}") from e
-        regs = {s: hinge.from_state(v) for s, v in blob["regressors"].items()}
+            regs = {s: hinge.from_state(v) for s, v in blob["regressors"].items()}
+            net = blob["net"]
+        except (KeyError, TypeError, AttributeError) as e:
+            raise ArtifactError(f"{pfile}: not an introspector ({e})") from e
         missing = [s for s in cfg.data.systems if s not in regs]
         if missing:
-            raise ValueError(f"{pfile}: no regressor for {missing}")
-        return cls(blob["net"], regs, cfg, **kwargs)
+            raise ArtifactError(f"{pfile}: no regressor for {missing}")
+        return cls(net, regs, cfg, **kwargs)
 
     # -- the pure step ------------------------------------------------------------------------
 
@@ -122,20 +164,18 @@ class Introspector:
         w, h = cfg.data.flow_size
         S = cfg.model.image_size
         rgb = jnp.asarray(rgb, jnp.float32)
-        grey_full = rgb @ jnp.asarray([0.299, 0.587, 0.114], jnp.float32)
-        grey = jax.image.resize(grey_full, (h, w), "linear", antialias=True)
+        grey = resize_area(rgb_to_grey(rgb), (w, h))
         flow = tvl1(state.prev, grey, config=cfg.data.extract.tvl1)
-        level = _quantised(flow, DEFAULT_BOUND)
-        flow_q = level * (2.0 * DEFAULT_BOUND / 255.0) - DEFAULT_BOUND
-        pushed = jnp.concatenate([state.flows[1:], flow_q[None]], axis=0)
-        first = jnp.broadcast_to(flow_q[None], state.flows.shape)
+        level = to_levels(flow, cfg.data.extract.bound)  # the flow store's uint8 levels, as float
+        pushed = jnp.concatenate([state.flows[1:], level[None]], axis=0)
+        first = jnp.broadcast_to(level[None], state.flows.shape)
         flows = jnp.where(state.count == 1, first, jnp.where(state.count > 1, pushed, state.flows))
         new_state = IntrospectorState(grey, flows, state.count + 1)
-        # Network inputs on the stored grey-level scale (prepare_inputs dequantises).
-        q = (flows + DEFAULT_BOUND) * (255.0 / (2.0 * DEFAULT_BOUND))  # (L, h, w, 2)
-        q = jnp.transpose(q, (1, 2, 0, 3)).reshape(h, w, -1)  # interleaved x1 y1 x2 y2 ...
-        q = jax.image.resize(q, (S, S, q.shape[-1]), "linear", antialias=True)
-        frame = jax.image.resize(rgb, (S, S, 3), "linear", antialias=True)
+        # Network inputs on the stored grey-level scale (prepare_inputs dequantises), made as
+        # the dataset's reader makes them: interleaved x1 y1 x2 y2 ..., area-resized, rounded.
+        q = jnp.transpose(flows, (1, 2, 0, 3)).reshape(h, w, -1)
+        q = jnp.round(jnp.clip(resize_area(q, (S, S)), 0.0, 255.0))
+        frame = resize_area(rgb, (S, S))
         frame = jnp.round(jnp.clip(frame, 0.0, 1.0) * 255.0)
         batch = {"frame": frame[None], "flow": q[None]}
         _, fc8 = self._forward(params["net"], batch, None, False)

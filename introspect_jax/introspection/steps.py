@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from introspect_jax.geometry.depth import safe_inverse
 from introspect_jax.introspection.metrics import confidence_baseline
 from introspect_jax.introspection.targets import idepth_error, trajectory_agreement
 from introspect_jax.models import regressor as hinge
@@ -81,7 +82,7 @@ def make_eval_step(
 
     def labels(idepth):
         ok = idepth > 0
-        depth = jnp.where(ok, 1.0 / jnp.where(ok, idepth, 1.0), 0.0)
+        depth = safe_inverse(idepth, ok)
         return label_depth(depth, K, paths, cfg=collision)
 
     @jax.jit

@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
+from introspect_jax.geometry.depth import safe_inverse
+
 
 def trajectory_agreement(labels_perception: ArrayLike, labels_stereo: ArrayLike) -> jax.Array:
     """y_i: fraction of trajectories with the same collision label, (..., T) x (..., T) -> (...)."""
@@ -43,7 +45,7 @@ def idepth_error(
     est = jnp.asarray(idepth_est, jnp.float32)
     ds = jnp.asarray(depth_stereo, jnp.float32)
     ok = (est > 0) & jnp.isfinite(est) & (ds > 0) & jnp.isfinite(ds)
-    ref = jnp.where(ok, 1.0 / jnp.where(ok, ds, 1.0), 0.0)
+    ref = safe_inverse(ds, ok)
     err = jnp.where(ok, jnp.abs(est - ref), 0.0)
     n = ok.sum(axis=(-2, -1))
     mean = err.sum(axis=(-2, -1)) / jnp.maximum(n, 1)

@@ -40,8 +40,6 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from introspect_jax.train.state import TrainState
-
 
 class DepthNet(nn.Module):
     """Encoder-decoder inverse-depth network (see the module docstring).
@@ -253,14 +251,6 @@ def make_optimizer(
     return optax.chain(
         optax.clip_by_global_norm(1.0), optax.adamw(sched, weight_decay=weight_decay)
     )
-
-
-def init_state(
-    model: nn.Module, key: jax.Array, input_shape: tuple[int, ...], tx: optax.GradientTransformation
-) -> TrainState:
-    """Initialises the parameters for inputs of ``input_shape`` (N, h, w, 3) and the optimiser."""
-    params = jax.jit(model.init)(key, jnp.zeros(input_shape, jnp.float32))["params"]
-    return TrainState.create(params, tx)
 
 
 def predict(model: nn.Module, params: Any, rgb: jax.Array) -> tuple[jax.Array, jax.Array]:

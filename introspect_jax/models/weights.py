@@ -28,6 +28,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from introspect_jax.artifacts import ArtifactError, load_artifact, save_artifact
 from introspect_jax.models.alexnet import (
     CONV_NAMES,
     FC_NAMES,
@@ -48,8 +49,9 @@ _TORCH_KEYS = {
 }
 
 
-class WeightFileError(ValueError):
-    """A weight file that cannot be read or does not match the network."""
+class WeightFileError(ArtifactError):
+    """A weight file that cannot be read or does not match the network (the message names
+    the file)."""
 
 
 def _read_caffe_npy(path: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -246,23 +248,15 @@ def save_temporal_stack(
     Returns:
       The path of the parameter file. Both files are written to temporary names first.
     """
-    import json
-
-    from flax import serialization
-
-    directory = os.fspath(directory)
-    os.makedirs(directory, exist_ok=True)
-    path = os.path.join(directory, TEMPORAL_STACK_FILE)
-    data = serialization.msgpack_serialize(jax.tree.map(np.asarray, dict(params)))
-    for name, blob, mode in (
-        (TEMPORAL_STACK_FILE, data, "wb"),
-        (TEMPORAL_STACK_META, json.dumps(dict(meta), indent=2, sort_keys=True), "w"),
-    ):
-        tmp = os.path.join(directory, name + ".tmp")
-        with open(tmp, mode) as f:
-            f.write(blob)
-        os.replace(tmp, os.path.join(directory, name))
-    return path
+    return str(
+        save_artifact(
+            directory,
+            dict(params),
+            meta,
+            params_file=TEMPORAL_STACK_FILE,
+            meta_file=TEMPORAL_STACK_META,
+        )
+    )
 
 
 def load_temporal_stack(path: str | os.PathLike) -> tuple[dict, dict]:
@@ -273,24 +267,15 @@ def load_temporal_stack(path: str | os.PathLike) -> tuple[dict, dict]:
     Raises:
       WeightFileError: missing or unreadable files (named).
     """
-    import json
-
-    from flax import serialization
-
-    path = os.fspath(path)
-    directory = path if os.path.isdir(path) else os.path.dirname(path)
-    pfile = os.path.join(directory, TEMPORAL_STACK_FILE) if os.path.isdir(path) else path
-    mfile = os.path.join(directory, TEMPORAL_STACK_META)
-    for f in (pfile, mfile):
-        if not os.path.isfile(f):
-            raise WeightFileError(f"temporal stack: {f} does not exist (run pretrain_flow.py)")
     try:
-        with open(pfile, "rb") as f:
-            params = serialization.msgpack_restore(f.read())
-        with open(mfile, encoding="utf-8") as f:
-            meta = json.load(f)
-    except Exception as e:  # noqa: BLE001 - any decoding error
-        raise WeightFileError(f"temporal stack {pfile}: unreadable ({e})") from e
+        params, meta, pfile = load_artifact(
+            path,
+            params_file=TEMPORAL_STACK_FILE,
+            meta_file=TEMPORAL_STACK_META,
+            written_by="run pretrain_flow.py",
+        )
+    except ArtifactError as e:
+        raise WeightFileError(f"temporal stack: {e}") from e
     if not isinstance(params, dict) or "conv1" not in params:
         raise WeightFileError(f"temporal stack {pfile}: no conv1 in the parameters")
     return params, meta

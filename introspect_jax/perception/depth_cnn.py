@@ -37,30 +37,39 @@ import dataclasses
 import functools
 import time
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from tqdm.auto import tqdm
 
 from introspect_jax.configs import Config
 from introspect_jax.data.sequence import Sequence
 from introspect_jax.models.depth_cnn import (
     DepthNet,
-    init_state,
     make_loss_fn,
     make_optimizer,
     predict,
 )
-from introspect_jax.perception.base import (
-    FitInfo,
+from introspect_jax.perception.interface import FitInfo
+from introspect_jax.perception.learned import (
     LearnedPerception,
     gather_training_frames,
     mask_output,
     resize_images,
     upsample_maps,
 )
+from introspect_jax.train.state import TrainState
 from introspect_jax.train.steps import make_train_step
 
+
+def init_state(
+    model: nn.Module, key: jax.Array, input_shape: tuple[int, ...], tx: optax.GradientTransformation
+) -> TrainState:
+    """Initialises the parameters for inputs of ``input_shape`` (N, h, w, 3) and the optimiser."""
+    params = jax.jit(model.init)(key, jnp.zeros(input_shape, jnp.float32))["params"]
+    return TrainState.create(params, tx)
 
 @dataclasses.dataclass(frozen=True)
 class DepthCNNConfig(Config):
@@ -134,7 +143,7 @@ def infer(params, rgb: jax.Array, *, cfg: DepthCNNConfig, size: tuple[int, int])
 
 
 class DepthCNNPerception(LearnedPerception):
-    """The depth CNN as a :class:`~introspect_jax.perception.base.Perception`.
+    """The depth CNN as a :class:`~introspect_jax.perception.interface.Perception`.
 
     ``fit(train_sequences)`` (or ``load(path)``) first, then ``run(sequence)``.
     """

@@ -56,8 +56,9 @@ import numpy as np
 
 from introspect_jax.configs import Config
 from introspect_jax.data.sequence import Sequence
-from introspect_jax.perception.base import (
-    FitInfo,
+from introspect_jax.image import rgb_to_grey
+from introspect_jax.perception.interface import FitInfo
+from introspect_jax.perception.learned import (
     LearnedPerception,
     gather_training_frames,
     mask_output,
@@ -158,7 +159,7 @@ def pixel_maps(rgb: jax.Array, *, bins: int) -> jax.Array:
     Returns:
       float32 (h, w, 6 + bins).
     """
-    grey = rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114
+    grey = rgb_to_grey(jnp.asarray(rgb))
     p = jnp.pad(grey, 1, mode="edge")
     gx = 0.5 * (p[1:-1, 2:] - p[1:-1, :-2])
     gy = 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
@@ -475,7 +476,7 @@ def infer(params, rgb: jax.Array, *, cfg: PatchRegressionConfig, size: tuple[int
 
 
 class PatchRegressionPerception(LearnedPerception):
-    """The patch-feature RFF ridge regressor as a :class:`~introspect_jax.perception.base.Perception`.
+    """The patch-feature RFF ridge regressor as a :class:`~introspect_jax.perception.interface.Perception`.
 
     ``fit(train_sequences)`` (or ``load(path)``) first, then ``run(sequence)``.
     """

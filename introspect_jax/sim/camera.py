@@ -16,7 +16,7 @@ introspection model was trained on, with the same per-frame state:
 
 The right view (at ``+baseline`` along the camera's x axis, same gain) is only rendered when the
 stereo depth is needed: when the VO is (re-)initialised. Stereo depth is
-:func:`~introspect_jax.world.stereo.sgbm_depth` on the 8-bit pair, as the dataset's labels.
+:func:`~introspect_jax.data.stereo.sgbm_depth` on the 8-bit pair, as the dataset's labels.
 
 Conventions: world z up (metres), ``T_w_c`` camera to world, camera x right, y down, z forward;
 images float32 (H, W, 3) in [0, 1]; depth float32 (H, W) metres, 0 for sky.
@@ -31,7 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from introspect_jax.data.sequence import rgb_to_grey
+from introspect_jax.data.stereo import StereoConfig, sgbm_depth
+from introspect_jax.image import rgb_to_grey
 from introspect_jax.world.effects import (
     EffectsConfig,
     auto_exposure_gains,
@@ -50,7 +51,6 @@ from introspect_jax.world.render import (
     view_renderer,
 )
 from introspect_jax.world.simulate import check_image_size
-from introspect_jax.world.stereo import StereoConfig, sgbm_depth
 
 
 class Frame(NamedTuple):

@@ -69,6 +69,7 @@ import numpy as np
 import tqdm
 
 from introspect_jax.configs import Config
+from introspect_jax.data.stereo import StereoConfig
 from introspect_jax.planning.collision import depth_to_obstacles
 from introspect_jax.planning.control import (
     EMERGENCY_NAMES,
@@ -93,7 +94,6 @@ from introspect_jax.world.forest import (
     resolve_forest_config,
 )
 from introspect_jax.world.render import RenderConfig
-from introspect_jax.world.stereo import StereoConfig
 
 CONDITIONS = ("vo", "vo+introspection", "exact")
 DELIBERATIVE, EMERGENCY = 0, 1

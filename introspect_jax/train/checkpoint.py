@@ -13,7 +13,7 @@ mismatch raises :class:`CheckpointMismatchError` naming the folder and the first
 Several processes: every process makes the ``Checkpointer`` and calls ``save`` / ``restore``
 at the same steps (orbax coordinates them: each array is written once, the config by process
 0), on a folder all processes share. ``restore`` puts every array onto the sharding of its
-abstract leaf (``introspect_jax.train.parallel.shard_state``), so a run saved by N processes
+abstract leaf (``introspect_jax.parallel.shard_state``), so a run saved by N processes
 resumes on any number of devices.
 """
 

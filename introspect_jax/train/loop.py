@@ -14,7 +14,7 @@ current (finite) state before it propagates, so no work is lost (in a single pro
 processes of a multi-process run need not stop at the same step, so they resume from the last
 periodic checkpoint).
 
-Devices and hosts (:mod:`introspect_jax.train.parallel`): the step runs on a mesh over all
+Devices and hosts (:mod:`introspect_jax.parallel`): the step runs on a mesh over all
 devices, the state replicated and every batch sharded on ``"data"``; it is the same code on one
 device, on N devices of one host and on several processes. ``batches(start_step)`` yields, in
 each process, that process's rows of every global batch (``parallel.batch_rows(
@@ -34,8 +34,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from introspect_jax import parallel
 from introspect_jax.configs import Config
-from introspect_jax.train import parallel
 from introspect_jax.train.checkpoint import Checkpointer
 from introspect_jax.train.metrics import MetricsWriter
 from introspect_jax.train.state import TrainState

@@ -10,7 +10,7 @@ exactly. ``make_eval_step`` returns ``eval_step(state, batch) -> metrics`` (no d
 nothing donated: the state lives on). The undecorated pure functions are reachable as
 ``fn.__wrapped__`` for composing them in one's own jitted code.
 
-Given a ``mesh`` (:func:`introspect_jax.train.parallel.data_mesh`), the train step is jitted
+Given a ``mesh`` (:func:`introspect_jax.parallel.data_mesh`), the train step is jitted
 with explicit shardings: state, key and metrics replicated, the batch sharded on ``"data"``.
 The code of the step does not change: the mean over the sharded batch makes XLA insert the
 all-reduce of the gradient, and the fixed shardings make it compile once.
@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import optax
 from jax.sharding import Mesh
 
-from introspect_jax.train import parallel
+from introspect_jax import parallel
 from introspect_jax.train.state import TrainState
 
 LossFn = Callable[..., tuple[jax.Array, dict[str, jax.Array]]]
@@ -49,7 +49,7 @@ def make_train_step(
       optimizer: an optax transformation.
       jit: jit the step (state donated); False gives the pure function.
       mesh: a data mesh: state and key replicated on it, the batch (global ``jax.Array``, see
-        :func:`~introspect_jax.train.parallel.host_batch_to_global`) sharded on ``"data"``,
+        :func:`~introspect_jax.parallel.host_batch_to_global`) sharded on ``"data"``,
         metrics replicated. None: wherever the inputs are (one device).
     """
 

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 from introspect_jax.configs import Config
+from introspect_jax.geometry.depth import safe_inverse
 from introspect_jax.geometry.sampling import bilinear_sample
 from introspect_jax.vo.photometric import image_gradients
 
@@ -129,7 +130,7 @@ def init_from_depth(image: ArrayLike, depth: ArrayLike, config: MappingConfig | 
             f"image/depth: expected two (H, W) arrays, got {image.shape}, {depth.shape}"
         )
     ok = jnp.isfinite(depth) & (depth > 0) & gradient_mask(image, cfg.min_grad)
-    d = jnp.where(ok, 1.0 / jnp.where(ok, depth, 1.0), 0.0)
+    d = safe_inverse(depth, ok)
     var = jnp.where(ok, jnp.minimum((cfg.init_sigma_rel * d) ** 2, cfg.max_var), 0.0)
     return DepthMap(image, d, var, ok, jnp.where(ok, cfg.validity_max / 2, 0.0))
 

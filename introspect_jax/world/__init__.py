@@ -4,6 +4,7 @@ MAV flights, and :func:`simulate_sequence` that puts them together.
 World frame: z up, ground plane z = 0, metres; poses ``T_w_c`` with the OpenCV camera frame.
 """
 
+from introspect_jax.data.stereo import StereoConfig, sgbm_depth
 from introspect_jax.world.effects import EffectsConfig
 from introspect_jax.world.flight import SEGMENT_LABELS, Flight, FlightConfig, generate_flight
 from introspect_jax.world.forest import (
@@ -15,7 +16,6 @@ from introspect_jax.world.forest import (
 )
 from introspect_jax.world.render import RenderConfig, intrinsics, render_poses, render_view
 from introspect_jax.world.simulate import SimulatedSequence, plan_sequence, simulate_sequence
-from introspect_jax.world.stereo import StereoConfig, sgbm_depth
 
 __all__ = [
     "FOREST_PRESETS",

@@ -24,12 +24,12 @@ from tqdm import tqdm
 
 from introspect_jax.configs import Config
 from introspect_jax.data.formats import SequenceWriter, is_complete
+from introspect_jax.data.stereo import StereoConfig
 from introspect_jax.world.effects import EffectsConfig
 from introspect_jax.world.flight import FlightConfig
 from introspect_jax.world.forest import FOREST_PRESETS
 from introspect_jax.world.render import RenderConfig
 from introspect_jax.world.simulate import iter_simulation, per_frame_meta, plan_sequence
-from introspect_jax.world.stereo import StereoConfig
 
 
 @dataclasses.dataclass(frozen=True)

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from introspect_jax.configs import Config
+from introspect_jax.image import rgb_to_grey
 
 _HI = jax.lax.Precision.HIGHEST
 
@@ -325,5 +326,5 @@ def batched_meter(cfg: EffectsConfig):
 def exposure_flags(display: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Fractions (B,) of over-exposed (luma > 0.98) and under-exposed (luma < 0.1) pixels of
     display images (B, H, W, 3) in [0, 1]."""
-    y = np.asarray(display, np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)
+    y = rgb_to_grey(np.asarray(display, np.float32))
     return (y > 0.98).mean(axis=(-1, -2)), (y < 0.1).mean(axis=(-1, -2))

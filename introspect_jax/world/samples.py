@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from introspect_jax.data.formats import write_png
+from introspect_jax.image import rgb_to_grey
 from introspect_jax.world.effects import EffectsConfig, auto_exposure_gains, camera_image, meter
 from introspect_jax.world.flight import camera_pose
 from introspect_jax.world.forest import ForestConfig, generate_forest
@@ -92,7 +93,7 @@ def exposure_demo(
         for k, (r, d, g) in enumerate(zip(out["radiance"], out["depth"], gains, strict=True))
     ]
     imgs = np.stack(imgs)
-    y = imgs @ np.array([0.299, 0.587, 0.114], np.float32)
+    y = rgb_to_grey(imgs)
     return imgs, np.asarray(gains), (y > 0.98).mean(axis=(1, 2))
 
 

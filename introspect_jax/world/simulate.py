@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from introspect_jax.data.sequence import InMemorySequence
+from introspect_jax.data.stereo import StereoConfig, sgbm_depth
 from introspect_jax.world.effects import (
     EffectsConfig,
     auto_exposure_gains,
@@ -40,7 +41,6 @@ from introspect_jax.world.render import (
     stereo_poses,
     view_renderer,
 )
-from introspect_jax.world.stereo import StereoConfig, sgbm_depth
 
 GENERATOR = "introspect_jax.world"
 

@@ -332,3 +332,24 @@ def host_batch_to_global(batch: Any, mesh: Mesh, global_batch: int | None = None
         for _, x in leaves
     ]
     return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def pad_batch(batch: T, size: int) -> T:
+    """Pads the leading axis of every leaf of a host batch to ``size`` by repeating its last
+    row, so that a short last batch runs through the one compiled shape (the caller drops the
+    padded rows of the output: row ``i`` of a per-example function's output depends on row
+    ``i`` of its input alone).
+
+    Args:
+      batch: a NumPy array or a pytree of them, each (k, ...) with the same 1 <= k <= size.
+      size: the compiled batch size.
+    """
+
+    def pad(x):
+        x = np.asarray(x)
+        k = x.shape[0]
+        if not 1 <= k <= size:
+            raise ValueError(f"pad_batch: a batch of {k} rows cannot be padded to {size}")
+        return x if k == size else np.concatenate([x, np.repeat(x[-1:], size - k, 0)], 0)
+
+    return jax.tree.map(pad, batch)

@@ -22,7 +22,7 @@ function of its index, which makes resumption exact); the paper preset's schedul
 Simonyan's (SGD with momentum 0.9, lr 1e-2, x0.1 every 30K steps, 80K steps, batch 256,
 dropout 0.9 on fc6/fc7 of the temporal net).
 
-Several processes (:mod:`introspect_jax.train.parallel`; every process runs the same call, the
+Several processes (:mod:`introspect_jax.parallel`; every process runs the same call, the
 data and run folder on a shared filesystem): process 0 writes the built-in clips, the flow
 extraction is split between the processes, each reads its rows of every global batch, every
 process evaluates on its copy of the parameters, and process 0 writes the outputs.
@@ -44,13 +44,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from introspect_jax import parallel
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.data import action_clips
 from introspect_jax.data.builtin_actions import BuiltinActionsConfig, write_builtin_actions
+from introspect_jax.data.flow_store import ExtractConfig
 from introspect_jax.data.hmdb51 import load_hmdb51_split
 from introspect_jax.data.ucf101 import load_ucf101_split
-from introspect_jax.flow.codec import DEFAULT_BOUND
-from introspect_jax.flow.extract import ExtractConfig
+from introspect_jax.flow.codec import DEFAULT_BOUND, dequantise
 from introspect_jax.flow.stacking import subtract_mean_displacement, ten_crops
 from introspect_jax.models.alexnet import (
     MultiHeadConfig,
@@ -60,7 +61,6 @@ from introspect_jax.models.alexnet import (
     tiny_stack,
 )
 from introspect_jax.models.weights import save_temporal_stack
-from introspect_jax.train import parallel
 from introspect_jax.train.loop import LoopConfig, train_loop
 from introspect_jax.train.optim import OptimConfig, make_optimizer
 from introspect_jax.train.state import TrainState
@@ -171,7 +171,7 @@ def preset(name: str) -> PretrainConfig:
 
 def prepare_stacks(q: jax.Array, bound: float) -> jax.Array:
     """uint8 stacks (..., H, W, 2L) -> float32 pixels with each channel's mean flow removed."""
-    x = jnp.asarray(q, jnp.float32) * (2.0 * bound / 255.0) - bound
+    x = dequantise(jnp.asarray(q), bound)
     return subtract_mean_displacement(x)
 
 
@@ -227,7 +227,7 @@ def make_video_score_fn(model: MultiHeadTemporal, bound: float):
 
     @jax.jit
     def scores(params, q):
-        x = jnp.asarray(q, jnp.float32) * (2.0 * bound / 255.0) - bound
+        x = dequantise(jnp.asarray(q), bound)
         crops = jax.vmap(lambda s: ten_crops(s, size))(x)  # (k, 10, c, c, 2L)
         crops = subtract_mean_displacement(crops.reshape((-1, *crops.shape[2:])))
         logits, _ = model.apply({"params": params}, crops, train=False)
@@ -283,8 +283,7 @@ def evaluate(
             for s in range(0, len(q), cfg.eval_chunk):
                 chunk = q[s : s + cfg.eval_chunk]
                 n = len(chunk)
-                if n < cfg.eval_chunk:  # pad to the one compiled shape; the padding is dropped
-                    chunk = np.concatenate([chunk, np.repeat(chunk[-1:], cfg.eval_chunk - n, 0)])
+                chunk = parallel.pad_batch(chunk, cfg.eval_chunk)  # the padding is dropped
                 total = total + jax.device_get(score_fn(params, chunk))[name][:n].sum(axis=0)
             for k, hit in topk_hits(np.asarray(total), int(item["label"])).items():
                 hits[k] += int(hit)

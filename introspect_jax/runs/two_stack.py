@@ -18,11 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from introspect_jax import parallel
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.data import synthetic_motion
 from introspect_jax.models.alexnet import TwoStackAlexNet, TwoStackConfig, two_stack_preset
 from introspect_jax.models.weights import load_imagenet_weights, merge_stack_params
-from introspect_jax.train import parallel
 from introspect_jax.train.loop import LoopConfig, train_loop
 from introspect_jax.train.optim import OptimConfig, make_optimizer
 from introspect_jax.train.state import TrainState

@@ -1,30 +1,14 @@
-"""The perception interface: a depth estimator that turns a sequence into per-frame inverse
-depth with a variance (paper §V-B, the *system-agnostic* experiment: the same introspection
-model is trained against three different perception systems).
-
-Data contract (shared/DESIGN.md): ``idepth`` float32 (N, H, W) in 1/m, 0 where the estimator
-gives no depth; ``idepth_var`` float32 (N, H, W) in 1/m^2, 0 wherever ``idepth`` is 0. N, H, W
-are the sequence's frame count and image size, whatever resolution an estimator works at
-internally. ``seconds_per_frame`` is the estimator's measured wall time per frame: for the learned
-estimators the jitted inference only (frames are read from the sequence before the clock starts,
-compilation is done on a warm-up batch outside the clock); for the VO the whole of ``run_vo``
-(its frame reads are in-memory for simulated data, and the first call at an image size includes
-the compilation of its step -- run it twice to time it warm).
-
-This module also holds what the learned estimators share: gathering training frames with their
-supervision depth, area-downsampling a depth map with invalid pixels to inverse depth, resizing
-images on the device, and the parameter files (flax msgpack + JSON config beside).
-"""
+"""What the learned estimators share: the base class (fit or load, then ``run`` in batches with
+one jitted inference function), gathering training frames with their supervision depth,
+area-downsampling a depth map with invalid pixels to inverse depth, and resizing images on the
+device."""
 
 from __future__ import annotations
 
-import dataclasses
 import functools
-import json
-import os
 import time
 from collections.abc import Iterable, Iterator
-from typing import Any, NamedTuple, Protocol, runtime_checkable
+from typing import Any
 
 import cv2
 import jax
@@ -33,59 +17,10 @@ import numpy as np
 
 from introspect_jax.configs import Config
 from introspect_jax.data.sequence import Sequence
-
-PARAMS_FILE = "params.msgpack"
-CONFIG_FILE = "config.json"
-
-
-class PerceptionOutput(NamedTuple):
-    """Per-frame depth of one perception system over a sequence (N frames, H x W images).
-
-    Attributes:
-      idepth: float32 (N, H, W) inverse depth, 1/m, 0 where invalid.
-      idepth_var: float32 (N, H, W) its variance, 1/m^2, 0 where ``idepth`` is 0.
-      seconds_per_frame: measured wall time of the estimator per frame, seconds.
-    """
-
-    idepth: np.ndarray
-    idepth_var: np.ndarray
-    seconds_per_frame: float
-
-
-class FitInfo(NamedTuple):
-    """What a learned estimator's ``fit`` reports.
-
-    Attributes:
-      seconds: wall time of the fit (data preparation, compilation and optimisation), s.
-      num_frames: training frames used.
-      num_pixels: supervised (valid) target pixels at the estimator's working resolution.
-      metrics: name -> value; ``loss`` float32 (steps,) per-step training loss for the CNN,
-        ``train_mae``/``oof_mae`` (1/m) for the patch regressor, and so on.
-    """
-
-    seconds: float
-    num_frames: int
-    num_pixels: int
-    metrics: dict[str, Any]
-
-
-@runtime_checkable
-class Perception(Protocol):
-    """A depth estimator behind one interface (VO, depth CNN, patch regression)."""
-
-    name: str
-
-    def run(self, sequence: Sequence, *, progress: bool = True) -> PerceptionOutput:
-        """Estimates inverse depth and its variance for every frame of ``sequence``."""
-        ...
-
-
-class NotFittedError(RuntimeError):
-    """``run``/``save`` of a learned estimator before ``fit`` or ``load``."""
-
-
-class PerceptionFileError(ValueError):
-    """A parameter or config file is missing, unreadable or does not match the estimator."""
+from introspect_jax.geometry.depth import safe_inverse
+from introspect_jax.parallel import pad_batch
+from introspect_jax.perception.files import load_params, save_params
+from introspect_jax.perception.interface import NotFittedError, PerceptionOutput
 
 
 class LearnedPerception:
@@ -157,182 +92,6 @@ class LearnedPerception:
 
 
 # ---------------------------------------------------------------------------------------------
-# The VO behind the interface.
-
-
-class VOPerception:
-    """The direct monocular VO (:func:`introspect_jax.vo.pipeline.run_vo`) as a :class:`Perception`.
-
-    Its inverse depth and variance are the VO's semi-dense map in each frame, unchanged.
-    """
-
-    name = "vo"
-
-    def __init__(self, config=None):
-        from introspect_jax.vo.pipeline import VOConfig
-
-        self.config = config if config is not None else VOConfig()
-
-    def run(self, sequence: Sequence, *, progress: bool = True) -> PerceptionOutput:
-        """Runs the VO over ``sequence``; ``progress`` overrides ``config.progress``.
-
-        Returns:
-          :class:`PerceptionOutput`; ``seconds_per_frame`` is ``run_vo``'s wall time / N
-          (including its step's compilation on the first call at an image size).
-        """
-        from introspect_jax.vo.pipeline import run_vo
-
-        cfg = dataclasses.replace(self.config, progress=progress)
-        t0 = time.perf_counter()
-        res = run_vo(sequence, config=cfg)
-        seconds = time.perf_counter() - t0
-        idepth = np.asarray(res.idepth, np.float32)
-        var = np.where(idepth > 0, np.asarray(res.idepth_var, np.float32), 0.0)
-        return PerceptionOutput(idepth, var.astype(np.float32), seconds / max(len(sequence), 1))
-
-
-# ---------------------------------------------------------------------------------------------
-# Registry.
-
-
-def make_perception(name: str, **kwargs) -> Perception:
-    """Builds a perception system by name.
-
-    Args:
-      name: ``"vo"`` (:class:`VOPerception`), ``"depth_cnn"``
-        (:class:`~introspect_jax.perception.depth_cnn.DepthCNNPerception`) or
-        ``"patch_regression"``
-        (:class:`~introspect_jax.perception.patch_regression.PatchRegressionPerception`).
-      **kwargs: passed to the class (``config=...``).
-
-    Returns:
-      The estimator; the learned ones need ``fit`` (or ``load``) before ``run``.
-    """
-    if name == "vo":
-        return VOPerception(**kwargs)
-    if name == "depth_cnn":
-        from introspect_jax.perception.depth_cnn import DepthCNNPerception
-
-        return DepthCNNPerception(**kwargs)
-    if name == "patch_regression":
-        from introspect_jax.perception.patch_regression import PatchRegressionPerception
-
-        return PatchRegressionPerception(**kwargs)
-    raise ValueError(f"unknown perception {name!r}; choose one of {PERCEPTIONS}")
-
-
-PERCEPTIONS = ("vo", "depth_cnn", "patch_regression")
-
-
-def load_perception(path: str | os.PathLike):
-    """Builds a learned estimator from a folder written by its ``save`` (config from JSON).
-
-    Args:
-      path: the folder holding ``params.msgpack`` and ``config.json``.
-
-    Returns:
-      The fitted estimator.
-    """
-    cfg_file = os.path.join(os.fspath(path), CONFIG_FILE)
-    meta = _read_json(cfg_file)
-    name = meta.get("name")
-    if name not in ("depth_cnn", "patch_regression"):
-        raise PerceptionFileError(f"{cfg_file}: 'name' is {name!r}, not a learned perception")
-    cls = type(make_perception(name).config)
-    try:
-        cfg = cls.from_dict(meta.get("config", {}))
-    except (ValueError, TypeError) as e:
-        raise PerceptionFileError(f"{cfg_file}: bad config ({e})") from e
-    return make_perception(name, config=cfg).load(path)
-
-
-# ---------------------------------------------------------------------------------------------
-# Parameter files.
-
-
-def _read_json(path: str) -> dict:
-    if not os.path.isfile(path):
-        raise PerceptionFileError(f"{path} does not exist")
-    try:
-        with open(path, encoding="utf-8") as f:
-            data = json.load(f)
-    except (OSError, json.JSONDecodeError) as e:
-        raise PerceptionFileError(f"{path}: unreadable ({e})") from e
-    if not isinstance(data, dict):
-        raise PerceptionFileError(f"{path}: expected a JSON object")
-    return data
-
-
-def save_params(path: str | os.PathLike, name: str, config: Config, params: Any) -> str:
-    """Writes ``params`` (flax msgpack) and ``{"name", "config"}`` (JSON) into folder ``path``.
-
-    Both files are written to temporary names first and then renamed. Returns the folder.
-    """
-    from flax import serialization
-
-    directory = os.fspath(path)
-    os.makedirs(directory, exist_ok=True)
-    blob = serialization.msgpack_serialize(jax.tree.map(np.asarray, params))
-    meta = json.dumps({"name": name, "config": config.to_dict()}, indent=2, sort_keys=True)
-    for fname, data, mode in ((PARAMS_FILE, blob, "wb"), (CONFIG_FILE, meta, "w")):
-        tmp = os.path.join(directory, fname + ".tmp")
-        with open(tmp, mode) as f:
-            f.write(data)
-        os.replace(tmp, os.path.join(directory, fname))
-    return directory
-
-
-def load_params(path: str | os.PathLike, name: str, config: Config, target: Any) -> Any:
-    """Reads :func:`save_params`'s files and checks them against the estimator.
-
-    Args:
-      path: the folder.
-      name: the estimator's registry name (must equal the file's).
-      config: the estimator's config (must equal the file's, field by field).
-      target: a parameter tree (arrays or ``jax.ShapeDtypeStruct``) of the expected structure,
-        shapes and dtypes.
-
-    Returns:
-      The parameter tree (NumPy arrays) in ``target``'s structure.
-
-    Raises:
-      PerceptionFileError: a missing/unreadable file, or a name, config, structure, shape or
-        dtype mismatch; the message names the file and the difference.
-    """
-    from flax import serialization
-
-    directory = os.fspath(path)
-    cfg_file = os.path.join(directory, CONFIG_FILE)
-    par_file = os.path.join(directory, PARAMS_FILE)
-    meta = _read_json(cfg_file)
-    if meta.get("name") != name:
-        raise PerceptionFileError(f"{cfg_file}: saved by {meta.get('name')!r}, not {name!r}")
-    saved, want = meta.get("config", {}), json.loads(config.to_json())
-    diff = sorted(k for k in set(saved) | set(want) if saved.get(k) != want.get(k))
-    if diff:
-        detail = ", ".join(f"{k}: file {saved.get(k)!r} vs {want.get(k)!r}" for k in diff)
-        raise PerceptionFileError(f"{cfg_file}: config does not match the estimator ({detail})")
-    if not os.path.isfile(par_file):
-        raise PerceptionFileError(f"{par_file} does not exist")
-    try:
-        with open(par_file, "rb") as f:
-            raw = serialization.msgpack_restore(f.read())
-        params = serialization.from_state_dict(target, raw)
-    except Exception as e:  # noqa: BLE001 - any decoding or structure error
-        raise PerceptionFileError(f"{par_file}: unreadable or wrong structure ({e})") from e
-    flat_t = jax.tree_util.tree_flatten_with_path(target)[0]
-    flat_p = jax.tree.leaves(params)
-    for (kp, t), p in zip(flat_t, flat_p, strict=True):
-        p = np.asarray(p)
-        if tuple(p.shape) != tuple(t.shape) or p.dtype != np.dtype(t.dtype):
-            raise PerceptionFileError(
-                f"{par_file}: {jax.tree_util.keystr(kp)} has shape {p.shape} {p.dtype}, "
-                f"expected {tuple(t.shape)} {np.dtype(t.dtype)}"
-            )
-    return jax.tree.map(np.asarray, params)
-
-
-# ---------------------------------------------------------------------------------------------
 # Training data.
 
 
@@ -380,7 +139,7 @@ def downsample_idepth(
     if depth.ndim != 2:
         raise ValueError(f"depth: expected (H, W), got {depth.shape}")
     ok = np.isfinite(depth) & (depth >= min_depth) & (depth <= max_depth)
-    inv = np.where(ok, 1.0 / np.where(ok, depth, 1.0), 0.0).astype(np.float32)
+    inv = safe_inverse(depth, ok).astype(np.float32)
     okf = ok.astype(np.float32)
     w, h = size
     if (depth.shape[1], depth.shape[0]) != (w, h):
@@ -475,14 +234,13 @@ def upsample_maps(maps: jax.Array, size: tuple[int, int]) -> jax.Array:
 
 
 def iter_frame_batches(sequence: Sequence, batch: int) -> Iterator[tuple[int, int, np.ndarray]]:
-    """Yields ``(start, count, rgb float32 (batch, H, W, 3))``, the last batch zero-padded."""
+    """Yields ``(start, count, rgb float32 (batch, H, W, 3))``, the last batch padded with
+    its last frame (:func:`introspect_jax.parallel.pad_batch`)."""
     n = len(sequence)
     for s in range(0, n, batch):
         k = min(batch, n - s)
         frames = [np.asarray(sequence.rgb(i), np.float32) for i in range(s, s + k)]
-        arr = np.stack(frames)
-        if k < batch:
-            arr = np.concatenate([arr, np.zeros((batch - k, *arr.shape[1:]), np.float32)], 0)
+        arr = pad_batch(np.stack(frames), batch)
         yield s, k, arr
 
 

@@ -19,7 +19,7 @@
 Run folder: ``metrics.json``, ``efr.png``, ``tb/``, ``metrics.jsonl``, the checkpoints,
 ``introspector.*``, ``cache/`` (targets, fitted estimators, flow store).
 
-Several processes (:mod:`introspect_jax.train.parallel`; every process runs the same call, the
+Several processes (:mod:`introspect_jax.parallel`; every process runs the same call, the
 run folder and data on a shared filesystem): process 0 writes the built-in forest, the targets
 and flows are split between the processes, each trains on its rows of every global batch, and
 every process evaluates on its copy of the parameters; process 0 writes the outputs.
@@ -27,7 +27,6 @@ every process evaluates on its copy of the parameters; process 0 writes the outp
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import sys
@@ -40,12 +39,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from introspect_jax.configs import Config, check_preset
+from introspect_jax import parallel
+from introspect_jax.configs import check_preset
 from introspect_jax.data.formats import read_sequence
 from introspect_jax.data.loader import iterate, step_batches
 from introspect_jax.introspection import dataset as D
 from introspect_jax.introspection import metrics as M
 from introspect_jax.introspection import model as IM
+from introspect_jax.introspection.config import IntrospectionConfig
+from introspect_jax.introspection.online import save_introspector
 from introspect_jax.models import regressor as hinge
 from introspect_jax.models.alexnet import StackConfig, TwoStackAlexNet, TwoStackConfig, tiny_stack
 from introspect_jax.models.weights import (
@@ -56,69 +58,10 @@ from introspect_jax.models.weights import (
 )
 from introspect_jax.perception.depth_cnn import DepthCNNConfig
 from introspect_jax.perception.patch_regression import PatchRegressionConfig
-from introspect_jax.train import parallel
 from introspect_jax.train.loop import LoopConfig, train_loop
 from introspect_jax.train.optim import OptimConfig, make_optimizer
 from introspect_jax.train.state import TrainState
 from introspect_jax.world.dataset import DatasetConfig, sequence_entries, write_dataset
-
-INTROSPECTOR_FILE = "introspector.msgpack"
-INTROSPECTOR_META = "introspector.json"
-MODES = ("two_stage", "joint")
-
-
-@dataclasses.dataclass(frozen=True)
-class IntrospectionConfig(Config):
-    """A whole introspection run. ``model.num_classes`` is set to systems x bins."""
-
-    data: D.IntrospectionDataConfig = D.IntrospectionDataConfig()
-    model: TwoStackConfig = TwoStackConfig()
-    optim: OptimConfig = OptimConfig()
-    loop: LoopConfig = LoopConfig()
-    # The built-in forest dataset (used when no sequences are given).
-    forest: DatasetConfig = DatasetConfig()
-    # Failure classes of the softmax (see introspection.model): K classes per system, with
-    # edges on f = 1 - y per system; empty = the training frames' quantiles (set at the start).
-    failure_classes: int = 3
-    bin_edges: tuple[tuple[float, ...], ...] = ()
-    # Horizontal flips of frame and flow stack in training (a mirrored forest is as hard).
-    flip: bool = True
-    # "two_stage": softmax network, then hinge regressors on frozen fc8; "joint": one step.
-    mode: str = "two_stage"
-    # Hinge regressor: C (scikit-learn's: it multiplies the hinge *sum* over the training
-    # frames, so scale it as 1 / frames; C x frames ~ 1.5 worked best on the demo data,
-    # measured against 1.0 and joint training), epsilon (of the failure score), and the
-    # weight of its loss in joint mode.
-    C: float = 0.003
-    epsilon: float = 0.02
-    hinge_weight: float = 1.0
-    # Alert threshold on the score (the paper's 0.5).
-    threshold: float = 0.5
-    # Normalisation of the frame for the spatial stack ("unit", "caffe", "torchvision"); set
-    # from the ImageNet weights' layout when they are given.
-    normalisation: str = "unit"
-    # EFR curve points.
-    efr_points: int = 101
-    # Host loading: grain workers and batches they prefetch; frames per evaluation batch.
-    workers: int = 2
-    prefetch: int = 2
-    eval_batch: int = 32
-
-    def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if self.failure_classes < 2:
-            raise ValueError("failure_classes must be >= 2")
-        for e in self.bin_edges:
-            if len(e) != self.failure_classes - 1 or list(e) != sorted(e):
-                raise ValueError(
-                    f"bin_edges: each system needs {self.failure_classes - 1} increasing edges, "
-                    f"got {self.bin_edges}"
-                )
-
-    @property
-    def num_bins(self) -> int:
-        return self.failure_classes
 
 
 def preset(name: str) -> IntrospectionConfig:
@@ -276,10 +219,7 @@ def features(params, forward, reader: D.FrameReader, cfg: IntrospectionConfig, *
     bar = tqdm(total=n, desc="features", disable=not progress, leave=False, unit="frame")
     for batch in iterate(ds, workers=cfg.workers, prefetch=cfg.prefetch):
         k = len(batch["index"])
-        if k < bs:  # pad to one compiled shape
-            batch = {
-                key: np.concatenate([v, np.repeat(v[-1:], bs - k, 0)]) for key, v in batch.items()
-            }
+        batch = parallel.pad_batch(batch, bs)  # one compiled shape; the padding is dropped
         lg, f = jax.device_get(fwd(params["net"], batch))
         fc8s.append(f[:k])
         logits.append(lg[:k])
@@ -445,7 +385,12 @@ def run_introspection(
             print(f"not using the temporal stack: {e}", file=sys.stderr)
     model = TwoStackAlexNet(cfg.model)
     forward = IM.make_forward(
-        model, len(systems), cfg.num_bins, cfg.data.flow_scale, cfg.normalisation
+        model,
+        len(systems),
+        cfg.num_bins,
+        cfg.data.flow_scale,
+        cfg.normalisation,
+        cfg.data.extract.bound,
     )
     loss_fn = IM.make_loss_fn(
         forward,
@@ -556,22 +501,6 @@ def run_introspection(
     with open(workdir / "metrics.json", "w", encoding="utf-8") as f:
         json.dump(_jsonable(results), f, indent=2, sort_keys=True)
     return results
-
-
-def save_introspector(workdir, net_params, regressors, cfg: IntrospectionConfig) -> None:
-    """Writes the online model: network parameters and regressors (msgpack) + config (JSON)."""
-    from flax import serialization
-
-    blob = serialization.msgpack_serialize(
-        {
-            "net": jax.tree.map(np.asarray, net_params),
-            "regressors": {s: hinge.to_state(r) for s, r in regressors.items()},
-        }
-    )
-    tmp = Path(workdir) / (INTROSPECTOR_FILE + ".tmp")
-    tmp.write_bytes(blob)
-    os.replace(tmp, Path(workdir) / INTROSPECTOR_FILE)
-    (Path(workdir) / INTROSPECTOR_META).write_text(cfg.to_json())
 
 
 def _jsonable(x):

@@ -28,11 +28,9 @@ import dataclasses
 import functools
 import hashlib
 import json
-import math
 import multiprocessing
 import os
 import time
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -41,14 +39,21 @@ import tqdm
 
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.introspection.metrics import auroc
+from introspect_jax.introspection.online import (
+    INTROSPECTOR_FILE,
+    INTROSPECTOR_META,
+    read_introspector_config,
+)
+from introspect_jax.sim import plots
 from introspect_jax.sim.flight import (
     CONDITIONS,
     EMERGENCY,
     ClosedLoopConfig,
-    FlightRecord,
     fly_closed_loop,
     make_world,
 )
+from introspect_jax.sim.intervals import bootstrap_interval, distance_per_intervention
+from introspect_jax.sim.records import flight_name, read_flight, read_flights, write_flight
 from introspect_jax.world.forest import FOREST_PRESETS
 from introspect_jax.world.render import RenderConfig
 
@@ -125,84 +130,6 @@ def preset(name: str) -> FlyConfig:
 
 
 # ---------------------------------------------------------------------------------------------
-# Intervals.
-
-
-def _poisson_cdf(k: int, mu: float) -> float:
-    """P(X <= k) for X ~ Poisson(mu)."""
-    if mu <= 0:
-        return 1.0
-    return float(sum(math.exp(i * math.log(mu) - mu - math.lgamma(i + 1)) for i in range(k + 1)))
-
-
-def _solve(f, target: float, lo: float, hi: float) -> float:
-    """Root of the decreasing f(mu) = target by bisection on [lo, hi]."""
-    while f(hi) > target:
-        hi *= 2.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if f(mid) > target else (lo, mid)
-    return 0.5 * (lo + hi)
-
-
-def poisson_interval(count: int, confidence: float = 0.95) -> tuple[float, float]:
-    """Exact (Garwood) two-sided interval of a Poisson mean from one observed ``count``.
-
-    ``lo`` solves ``P(X >= count | lo) = alpha / 2`` (0 when count = 0), ``hi`` solves
-    ``P(X <= count | hi) = alpha / 2``; the same as the chi-square quantiles
-    ``chi2(alpha/2, 2k) / 2`` and ``chi2(1 - alpha/2, 2k + 2) / 2``.
-    """
-    k = int(count)
-    if k < 0:
-        raise ValueError(f"poisson_interval: count must be >= 0, got {count}")
-    a = 1.0 - confidence
-    hi = _solve(lambda m: _poisson_cdf(k, m), a / 2, 0.0, k + 10.0)
-    lo = 0.0 if k == 0 else _solve(lambda m: _poisson_cdf(k - 1, m), 1 - a / 2, 0.0, k + 10.0)
-    return lo, hi
-
-
-def distance_per_intervention(
-    distance_m: float, interventions: int, confidence: float = 0.95
-) -> dict[str, Any]:
-    """``D / N`` with the interval ``[D / hi, D / lo]`` from :func:`poisson_interval`.
-
-    Returns ``{"estimate", "lo", "hi"}`` in metres; ``estimate`` and ``hi`` are None (infinite)
-    when there was no intervention (``lo`` is then the one-sided-like lower bound D / hi).
-    """
-    lo_mu, hi_mu = poisson_interval(interventions, confidence)
-    est = distance_m / interventions if interventions else None
-    return {
-        "estimate": est,
-        "lo": distance_m / hi_mu,
-        "hi": distance_m / lo_mu if lo_mu > 0 else None,
-    }
-
-
-def bootstrap_interval(
-    distances: Sequence[float],
-    counts: Sequence[int],
-    *,
-    confidence: float = 0.95,
-    resamples: int = 2000,
-    seed: int = 0,
-) -> tuple[float | None, float | None]:
-    """Percentile bootstrap over flights of ``sum(D) / sum(N)`` (None where infinite)."""
-    d = np.asarray(distances, np.float64)
-    c = np.asarray(counts, np.float64)
-    if d.size == 0:
-        return None, None
-    rng = np.random.default_rng(seed)
-    idx = rng.integers(0, d.size, (resamples, d.size))
-    num, den = d[idx].sum(1), c[idx].sum(1)
-    with np.errstate(divide="ignore"):
-        ratio = np.where(den > 0, num / np.maximum(den, 1e-300), np.inf)
-    a = 1.0 - confidence
-    lo, hi = np.quantile(ratio, [a / 2, 1 - a / 2], method="inverted_cdf")  # inf-safe
-    f = lambda x: float(x) if np.isfinite(x) else None
-    return f(lo), f(hi)
-
-
-# ---------------------------------------------------------------------------------------------
 # Introspectors.
 
 
@@ -215,9 +142,9 @@ def untrained_introspector(seed: int = 0, preset_name: str = "smoke"):
     import jax.numpy as jnp
 
     from introspect_jax.introspection.online import Introspector
-    from introspect_jax.introspection.train import preset as intro_preset
     from introspect_jax.models import regressor as hinge
     from introspect_jax.models.alexnet import TwoStackAlexNet
+    from introspect_jax.runs.introspection import preset as intro_preset
 
     cfg = intro_preset(preset_name)
     cfg = cfg.replace(model=cfg.model.replace(num_classes=len(cfg.data.systems) * cfg.num_bins))
@@ -246,8 +173,6 @@ def _introspector(run: str, system: str):
 
 def introspector_id(run: str) -> str:
     """Identity of the introspector of ``run``: the sha1 of its weight file, or "untrained"."""
-    from introspect_jax.introspection.train import INTROSPECTOR_FILE
-
     if run == UNTRAINED:
         return "untrained"
     f = Path(run) / INTROSPECTOR_FILE
@@ -263,10 +188,6 @@ def introspector_id(run: str) -> str:
 # Flights.
 
 
-def flight_name(condition: str, density: str, seed: int) -> str:
-    return f"{condition.replace('+', '_')}_{density}_s{seed}"
-
-
 def _uses_introspector(cfg: FlyConfig, condition: str) -> bool:
     return condition == "vo+introspection" or (condition == "vo" and cfg.passive_scores)
 
@@ -280,54 +201,6 @@ def _identity(cfg: FlyConfig, condition: str, density: str, seed: int, intro_id:
         "introspector": intro_id if _uses_introspector(cfg, condition) else None,
         "system": cfg.system if _uses_introspector(cfg, condition) else None,
     }
-
-
-def _write_flight(path: Path, identity: dict, rec: FlightRecord) -> dict:
-    """Writes a flight's JSON (+ strips npz) atomically; returns the JSON's content."""
-    arrays = {}
-    strip_meta: dict[str, list] = {}
-    for kind, strips in rec.strips.items():
-        strip_meta[kind] = []
-        for j, s in enumerate(strips):
-            arrays[f"{kind}_{j}_frames"] = s["frames"]
-            arrays[f"{kind}_{j}_indices"] = s["indices"]
-            arrays[f"{kind}_{j}_scores"] = s["scores"]
-            strip_meta[kind].append(int(s["frame"]))
-    out = {
-        "identity": identity,
-        "summary": rec.summary(),
-        "threshold": None if not np.isfinite(rec.threshold) else rec.threshold,
-        "interventions": rec.interventions,
-        "alerts": rec.alerts,
-        "strips": strip_meta,
-        "log": rec.log(),
-    }
-    npz = path.with_suffix(".npz")
-    tmp = npz.with_name(npz.stem + ".part.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, npz)
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(json.dumps(out, allow_nan=False))
-    os.replace(tmp, path)
-    return out
-
-
-def _read_flight(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
-def load_strips(path: str | os.PathLike, kind: str, j: int) -> dict[str, np.ndarray]:
-    """Strip ``j`` of ``kind`` ("alert" / "intervention") of a flight file: ``frames`` uint8
-    (k, H, W, 3), ``indices`` (k,), ``scores`` (k,)."""
-    npz = Path(path).with_suffix(".npz")
-    try:
-        with np.load(npz) as z:
-            return {k: z[f"{kind}_{j}_{k}"] for k in ("frames", "indices", "scores")}
-    except (OSError, KeyError, ValueError) as e:
-        raise ValueError(f"{npz}: no {kind} strip {j} ({e})") from e
 
 
 def _fly_task(task: dict) -> dict:
@@ -350,7 +223,7 @@ def _fly_task(task: dict) -> dict:
         position=pos,
     )
     path = Path(task["path"])
-    out = _write_flight(path, task["identity"], rec)
+    out = write_flight(path, task["identity"], rec)
     return {"name": path.stem, "summary": out["summary"]}
 
 
@@ -390,7 +263,7 @@ def run_flights(
             for cond in order:
                 path = fdir / (flight_name(cond, dens, seed) + ".json")
                 ident = _identity(cfg, cond, dens, seed, intro_id)
-                old = _read_flight(path) if path.is_file() else None
+                old = read_flight(path) if path.is_file() else None
                 if old is not None and old.get("identity") == ident:
                     done[path.stem] = old["summary"]
                     continue
@@ -430,10 +303,8 @@ def run_flights(
 
 def _check_introspector(cfg: FlyConfig) -> None:
     """The run's frames should be the loop's image size (warn otherwise)."""
-    from introspect_jax.introspection.train import INTROSPECTOR_META, IntrospectionConfig
-
     meta = Path(cfg.introspection_run) / INTROSPECTOR_META
-    icfg = IntrospectionConfig.from_json(meta.read_text())
+    icfg = read_introspector_config(cfg.introspection_run)
     if cfg.system not in icfg.data.systems:
         raise ValueError(
             f"FlyConfig.system {cfg.system!r} is not a system of {meta} ({icfg.data.systems})"
@@ -453,18 +324,11 @@ def _check_introspector(cfg: FlyConfig) -> None:
 
 
 def _flights(cfg: FlyConfig, root: Path) -> dict[tuple[str, str], list[dict]]:
-    out: dict[tuple[str, str], list[dict]] = {}
-    for dens in cfg.densities:
-        for cond in cfg.conditions:
-            rows = []
-            for seed in range(cfg.base_seed, cfg.base_seed + cfg.seeds):
-                path = root / "flights" / (flight_name(cond, dens, seed) + ".json")
-                f = _read_flight(path) if path.is_file() else None
-                if f is not None:
-                    f["path"] = str(path)
-                    rows.append(f)
-            out[(dens, cond)] = rows
-    return out
+    return read_flights(root, cfg.densities, cfg.conditions, _seeds(cfg))
+
+
+def _seeds(cfg: FlyConfig) -> range:
+    return range(cfg.base_seed, cfg.base_seed + cfg.seeds)
 
 
 def _score_before_failure(flights: list[dict], lead_s: float, fps: float):
@@ -620,222 +484,8 @@ def plot_all(cfg: FlyConfig, root: Path, summary: dict[str, Any]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
-    plot_distance_per_intervention(summary, root / "distance_per_intervention.png")
+    plots.plot_distance_per_intervention(summary, root / "distance_per_intervention.png")
     flights = _flights(cfg, root)
-    plot_flight_map(cfg, flights, root / "flight_map.png")
-    plot_strips(flights, "alert", root / "alert_strips.png")
-    plot_strips(flights, "intervention", root / "intervention_strips.png")
-
-
-_COLORS = {"vo": "#888888", "vo+introspection": "#1f77b4", "exact": "#2ca02c"}
-
-
-def plot_distance_per_intervention(summary: dict[str, Any], path: Path) -> None:
-    """Fig. 6: bars of D / N per condition, one panel per density, with the Poisson interval;
-    a hatched bar is a flight set without intervention (its height: the distance flown)."""
-    import matplotlib.pyplot as plt
-
-    rows = summary["conditions"]
-    dens = list(dict.fromkeys(r["density"] for r in rows))
-    fig, axes = plt.subplots(1, len(dens), figsize=(4.6 * len(dens), 4.2), squeeze=False)
-    for ax, d in zip(axes[0], dens, strict=True):
-        sub = [r for r in rows if r["density"] == d]
-        for j, r in enumerate(sub):
-            dpi = r["distance_per_intervention_m"]
-            zero = dpi["estimate"] is None
-            h = r["distance_m"] if zero else dpi["estimate"]
-            ax.bar(
-                j,
-                h,
-                color=_COLORS.get(r["condition"], "C3"),
-                hatch="//" if zero else None,
-                edgecolor="k",
-                lw=0.6,
-            )
-            if not zero:
-                hi = dpi["hi"] if dpi["hi"] is not None else h
-                ax.errorbar(j, h, yerr=[[h - dpi["lo"]], [hi - h]], color="k", capsize=4)
-            label = f"{h:.0f} m\n{r['interventions']} int." if not zero else f"none in\n{h:.0f} m"
-            ax.annotate(
-                label,
-                (j, h),
-                ha="center",
-                va="bottom",
-                fontsize=8,
-                xytext=(0, 3),
-                textcoords="offset points",
-            )
-        ax.set_xticks(range(len(sub)), [r["condition"] for r in sub], fontsize=9)
-        ax.set_title(d.replace("_", " "))
-        ax.set_ylabel("distance per intervention [m]")
-        ax.set_yscale("log")
-        top = max(
-            [r["distance_m"] for r in sub]
-            + [r["distance_per_intervention_m"]["hi"] or 0.0 for r in sub]
-        )
-        ax.set_ylim(1.0, max(10.0, top) * 3.0)
-    fig.suptitle("average distance flown per intervention (95% Poisson interval)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-def _pick_map(cfg: FlyConfig, flights) -> tuple[str, int] | None:
-    """The (density, seed) drawn in Fig. 7a: the densest forest's seed whose introspective
-    flight alerted the most (else the first)."""
-    dens = cfg.densities[-1]
-    best, best_n = None, -1
-    for f in flights.get((dens, "vo+introspection"), []) or flights.get(
-        (dens, cfg.conditions[0]), []
-    ):
-        n = f["summary"]["alert_onsets"]
-        if n > best_n:
-            best, best_n = f["identity"]["seed"], n
-    return None if best is None else (dens, best)
-
-
-def plot_flight_map(cfg: FlyConfig, flights, path: Path) -> None:
-    """Fig. 7a: top-down map of one forest, one panel per condition: trunks (brown), bushes
-    (green), the path (black; orange in emergency maneuvers), alerts (blue asterisks),
-    interventions (red crosses, dashed to the reset point)."""
-    import matplotlib.pyplot as plt
-
-    pick = _pick_map(cfg, flights)
-    if pick is None:
-        return
-    dens, seed = pick
-    world = make_world(dens, seed, cfg.loop)
-    conds = [
-        c for c in cfg.conditions if any(f["identity"]["seed"] == seed for f in flights[(dens, c)])
-    ]
-    f0 = world.forest
-    runs = {c: next(f for f in flights[(dens, c)] if f["identity"]["seed"] == seed) for c in conds}
-    allpos = np.concatenate([np.asarray(f["log"]["position"])[:, :2] for f in runs.values()])
-    lo, hi = allpos.min(0) - 4.0, allpos.max(0) + 4.0  # one extent for every panel
-    panel_h = float(np.clip(12.0 * (hi[1] - lo[1]) / max(hi[0] - lo[0], 1.0) + 0.8, 2.5, 7.0))
-    fig, axes = plt.subplots(len(conds), 1, figsize=(13, panel_h * len(conds)), squeeze=False)
-    alt = cfg.loop.altitude_m
-    ax_xy = (
-        f0.trunk_base[:, :2]
-        + f0.trunk_axis[:, :2] * (alt / np.maximum(f0.trunk_axis[:, 2], 1e-3))[:, None]
-    )
-    for ax, cond in zip(axes[:, 0], conds, strict=True):
-        fl = runs[cond]
-        pos = np.asarray(fl["log"]["position"])
-        mode = np.asarray(fl["log"]["mode"])
-        keep = np.all((ax_xy > lo) & (ax_xy < hi), axis=1)
-        for (x, y), r in zip(ax_xy[keep], f0.trunk_radius[keep], strict=True):
-            ax.add_patch(plt.Circle((x, y), r, color="saddlebrown"))
-        bk = np.all((f0.bush_center[:, :2] > lo) & (f0.bush_center[:, :2] < hi), axis=1)
-        for (x, y), r in zip(f0.bush_center[bk, :2], f0.bush_axes[bk, 0], strict=True):
-            ax.add_patch(plt.Circle((x, y), r, color="yellowgreen", alpha=0.5))
-        # Break the path at resets.
-        jumps = {i["frame"] + 1 for i in fl["interventions"]}
-        start = 0
-        for end in sorted(jumps | {len(pos)}):
-            seg = slice(start, end)
-            ax.plot(pos[seg, 0], pos[seg, 1], color="k", lw=1.0)
-            em = np.where(mode[seg] == EMERGENCY, 1.0, np.nan)
-            ax.plot(pos[seg, 0] * em, pos[seg, 1] * em, color="darkorange", lw=2.5)
-            start = end
-        for a in fl["alerts"]:
-            ax.plot(*a["position"][:2], "*", color="blue", ms=6, alpha=0.7, zorder=1)
-        for i in fl["interventions"]:
-            ax.plot(*i["position"][:2], "x", color="red", ms=9, mew=2)
-            ax.plot(
-                [i["position"][0], i["reset_to"][0]],
-                [i["position"][1], i["reset_to"][1]],
-                "--",
-                color="red",
-                lw=0.8,
-            )
-        s = fl["summary"]
-        ax.set_title(
-            f"{cond}: {s['distance_m']:.0f} m, {s['interventions']} interventions, "
-            f"{s['alert_onsets']} alerts ({dens.replace('_', ' ')}, seed {seed})",
-            fontsize=10,
-        )
-        ax.set_aspect("equal")
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_ylabel("y [m]")
-    axes[-1, 0].set_xlabel("x [m] (goal direction)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-
-
-def plot_strips(flights, kind: str, path: Path, max_rows: int = 4) -> None:
-    """Fig. 7c: rows of frames around alert onsets (``kind="alert"``, from the introspective
-    flights first) or before interventions (``"intervention"``, from the "vo" flights first),
-    one row per event from different flights, with each frame's score."""
-    import matplotlib.pyplot as plt
-
-    if kind == "alert":  # the alerts that acted; the passive ones only if there are none
-        order = (
-            ("vo+introspection",)
-            if any(
-                f["strips"].get(kind)
-                for (_, c), fl in flights.items()
-                if c == "vo+introspection"
-                for f in fl
-            )
-            else ("vo",)
-        )
-    else:
-        order = ("vo", "vo+introspection", "exact")
-    events = []
-    dens = list(dict.fromkeys(d for d, _ in flights))[::-1]  # the densest forest first
-    for cond in order:
-        # Round robin over the densities: seed 0 of each, then seed 1 of each, ...
-        per = [[f for f in flights.get((d, cond), []) if f["strips"].get(kind)] for d in dens]
-        for k in range(max((len(p) for p in per), default=0)):
-            events.extend((p[k], 0) for p in per if k < len(p))
-    # The first event of each flight, in that order; an event seen in another condition's
-    # flight (the flights of one forest are the same until they diverge) only once.
-    rows, seen = [], set()
-    for f, j in events:
-        idn = f["identity"]
-        key = (idn["density"], idn["seed"], f["strips"][kind][j])
-        if key not in seen and len(rows) < max_rows:
-            seen.add(key)
-            rows.append((f, j))
-    if not rows:
-        return
-    strips = [load_strips(f["path"], kind, j) for f, j in rows]
-    k = max(len(s["indices"]) for s in strips)
-    fig, axes = plt.subplots(len(rows), k, figsize=(2.2 * k, 1.9 * len(rows)), squeeze=False)
-    for r, ((f, j), s) in enumerate(zip(rows, strips, strict=True)):
-        ev = f["strips"][kind][j]
-        info = next((a for a in f[kind + "s"] if a["frame"] == ev), {})
-        for c in range(k):
-            ax = axes[r, c]
-            ax.axis("off")
-            if c >= len(s["indices"]):
-                continue
-            ax.imshow(s["frames"][c])
-            sc = s["scores"][c]
-            dt = (
-                (int(s["indices"][c]) - ev)
-                / f["summary"]["frames"]
-                * f["summary"]["seconds_simulated"]
-            )
-            ax.set_title(
-                f"t{dt:+.2f}s" + ("" if not np.isfinite(sc) else f"  score {sc:.2f}"), fontsize=7
-            )
-        idn = f["identity"]
-        what = (
-            f"{idn['condition']}\n{idn['density'].replace('_', ' ')} s{idn['seed']}, frame {ev}"
-            + (f", {info.get('kind')}" if kind == "intervention" else "")
-            + f"\noverexp. {info.get('overexposed', info.get('overexposed_max_1s', 0)):.2f}, "
-            f"yaw {info.get('yaw_rate_dps', info.get('yaw_rate_dps_1s', 0)):.0f} deg/s"
-        )
-        axes[r, 0].text(
-            -0.05, 0.5, what, transform=axes[r, 0].transAxes, ha="right", va="center", fontsize=7
-        )
-    title = "frames around alerts" if kind == "alert" else "frames before interventions"
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.subplots_adjust(left=0.22)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    plots.plot_flight_map(cfg, flights, root / "flight_map.png")
+    plots.plot_strips(flights, "alert", root / "alert_strips.png")
+    plots.plot_strips(flights, "intervention", root / "intervention_strips.png")

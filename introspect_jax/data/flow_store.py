@@ -13,7 +13,7 @@ and written to ``<out>/failures.json`` (an empty list when none).
 
 Several processes (every process calls it with the same arguments, the store on a filesystem
 they share): the videos still to do are split between them
-(:func:`introspect_jax.train.parallel.process_share`), each process writes only its own video
+(:func:`introspect_jax.parallel.process_share`), each process writes only its own video
 folders, and the report (done / skipped / failed) is gathered, so every process returns the
 report of the whole store and process 0 writes ``failures.json``. The store is the one a single
 process writes, file for file; resume works the same.
@@ -40,6 +40,7 @@ from introspect_jax.data.video import VIDEO_EXTENSIONS, VideoError, list_videos,
 from introspect_jax.flow import codec
 from introspect_jax.flow.compute import METHODS, compute_flow
 from introspect_jax.flow.tv_l1 import TVL1Config
+from introspect_jax.image import resize_area
 
 FAILURES_FILE = "failures.json"
 
@@ -134,14 +135,13 @@ def _decode_video(path: str, max_frames: int | None, size: tuple[int, int] | Non
 
 
 def _sequence_frames(src: _Source, config: ExtractConfig) -> np.ndarray:
-    import cv2
 
     n = len(src.seq) if config.max_frames is None else min(len(src.seq), config.max_frames)
     frames = []
     for i in range(n):
         g = np.asarray(src.seq.grey(i), np.float32)
         if config.size is not None:
-            g = cv2.resize(g, tuple(config.size), interpolation=cv2.INTER_AREA)
+            g = resize_area(g, tuple(config.size))
         frames.append(g)
     return np.stack(frames) if frames else np.zeros((0, 1, 1), np.float32)
 
@@ -255,7 +255,7 @@ def extract_flow_store(
       failed videos are listed there, in ``<out>/failures.json``, and in the summary printed
       at the end. Failures do not stop the other videos.
     """
-    from introspect_jax.train import parallel
+    from introspect_jax import parallel
 
     config = ExtractConfig() if config is None else config
     t0 = time.perf_counter()
@@ -302,31 +302,6 @@ def extract_flow_store(
         failures = [{"video": k, "error": v} for k, v in sorted(report.failed.items())]
         (out_dir / FAILURES_FILE).write_text(json.dumps(failures, indent=1))
     return report
-
-
-def open_sequences(paths: Iterable[str | os.PathLike]) -> list[Sequence]:
-    """Sequences on disk for the extractor: each path is a sequence folder (our format, TUM
-    RGB-D or KITTI, via ``introspect_jax.data.formats.open_sequence``) or a folder whose
-    subfolders are; raises ``FileNotFoundError`` naming a path that holds none."""
-    from introspect_jax.data.formats import open_sequence
-
-    out = []
-    for path in map(Path, paths):
-        try:
-            out.append(open_sequence(path))
-            continue
-        except (FileNotFoundError, ValueError):
-            pass
-        found = []
-        for sub in sorted(p for p in path.iterdir() if p.is_dir()) if path.is_dir() else []:
-            try:
-                found.append(open_sequence(sub))
-            except (FileNotFoundError, ValueError):
-                continue
-        if not found:
-            raise FileNotFoundError(f"{path}: neither a sequence folder nor one holding any")
-        out.extend(found)
-    return out
 
 
 def demo_sequences(

@@ -1,0 +1,85 @@
+"""Intervals on the distance flown per intervention (Fig. 6): the exact (Garwood) Poisson
+interval of an intervention count given the distance flown, and a percentile bootstrap over
+flights. Distances in metres."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+
+def _poisson_cdf(k: int, mu: float) -> float:
+    """P(X <= k) for X ~ Poisson(mu)."""
+    if mu <= 0:
+        return 1.0
+    return float(sum(math.exp(i * math.log(mu) - mu - math.lgamma(i + 1)) for i in range(k + 1)))
+
+
+def _solve(f, target: float, lo: float, hi: float) -> float:
+    """Root of the decreasing f(mu) = target by bisection on [lo, hi]."""
+    while f(hi) > target:
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if f(mid) > target else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def poisson_interval(count: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Exact (Garwood) two-sided interval of a Poisson mean from one observed ``count``.
+
+    ``lo`` solves ``P(X >= count | lo) = alpha / 2`` (0 when count = 0), ``hi`` solves
+    ``P(X <= count | hi) = alpha / 2``; the same as the chi-square quantiles
+    ``chi2(alpha/2, 2k) / 2`` and ``chi2(1 - alpha/2, 2k + 2) / 2``.
+    """
+    k = int(count)
+    if k < 0:
+        raise ValueError(f"poisson_interval: count must be >= 0, got {count}")
+    a = 1.0 - confidence
+    hi = _solve(lambda m: _poisson_cdf(k, m), a / 2, 0.0, k + 10.0)
+    lo = 0.0 if k == 0 else _solve(lambda m: _poisson_cdf(k - 1, m), 1 - a / 2, 0.0, k + 10.0)
+    return lo, hi
+
+
+def distance_per_intervention(
+    distance_m: float, interventions: int, confidence: float = 0.95
+) -> dict[str, Any]:
+    """``D / N`` with the interval ``[D / hi, D / lo]`` from :func:`poisson_interval`.
+
+    Returns ``{"estimate", "lo", "hi"}`` in metres; ``estimate`` and ``hi`` are None (infinite)
+    when there was no intervention (``lo`` is then the one-sided-like lower bound D / hi).
+    """
+    lo_mu, hi_mu = poisson_interval(interventions, confidence)
+    est = distance_m / interventions if interventions else None
+    return {
+        "estimate": est,
+        "lo": distance_m / hi_mu,
+        "hi": distance_m / lo_mu if lo_mu > 0 else None,
+    }
+
+
+def bootstrap_interval(
+    distances: Sequence[float],
+    counts: Sequence[int],
+    *,
+    confidence: float = 0.95,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> tuple[float | None, float | None]:
+    """Percentile bootstrap over flights of ``sum(D) / sum(N)`` (None where infinite)."""
+    d = np.asarray(distances, np.float64)
+    c = np.asarray(counts, np.float64)
+    if d.size == 0:
+        return None, None
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, d.size, (resamples, d.size))
+    num, den = d[idx].sum(1), c[idx].sum(1)
+    with np.errstate(divide="ignore"):
+        ratio = np.where(den > 0, num / np.maximum(den, 1e-300), np.inf)
+    a = 1.0 - confidence
+    lo, hi = np.quantile(ratio, [a / 2, 1 - a / 2], method="inverted_cdf")  # inf-safe
+    f = lambda x: float(x) if np.isfinite(x) else None
+    return f(lo), f(hi)
