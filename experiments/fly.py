@@ -14,43 +14,40 @@ folder (--introspection-run, default checkpoints/introspection/demo). Writes fli
 condition: distance, interventions, alerts, distance per intervention with a 95 % interval),
 distance_per_intervention.png (Fig. 6), flight_map.png (Fig. 7a), alert_strips.png (Fig. 7c),
 intervention_strips.png and one file per flight under flights/ into --workdir (default
-checkpoints/fly/<config>); run it again to resume (finished flights are kept).
+checkpoints/fly/<config>); run it again to resume (finished flights are kept). Several
+processes (the distributed flags) split the flights between them.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
-from introspect_jax.cli import add_config_args, default_workdir, resolve_config
-from introspect_jax.runs.fly import FlyConfig, preset, run_flights, table
+from introspect_jax.cli import make_parser, setup
+from introspect_jax.runs import fly
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_config_args(parser)
+    parser = make_parser(__doc__)
     parser.add_argument(
         "--introspection-run",
         default=None,
         help="train_introspection.py run folder (overrides the config's introspection_run)",
     )
     parser.add_argument("--workers", type=int, default=None, help="processes flying flights")
-    args = parser.parse_args(argv)
-    cfg = resolve_config(args, FlyConfig, preset)
+    args, cfg, workdir = setup(parser, argv, fly.Config, fly.preset, "fly")
     if args.introspection_run is not None:
         cfg = cfg.replace(introspection_run=args.introspection_run)
     if args.workers is not None:
         if args.workers < 1:
             parser.error("--workers must be >= 1")
         cfg = cfg.replace(workers=args.workers)
-    workdir = args.workdir or default_workdir("fly", args.preset)
     t0 = time.perf_counter()
     try:
-        summary = run_flights(cfg, workdir, progress=not args.no_progress)
+        summary = fly.run(cfg, workdir, progress=not args.no_progress)
     except FileNotFoundError as e:
         parser.error(str(e))
-    print(table(summary))
+    print(fly.table(summary))
     print(
         f"wrote {workdir}/flights.json and the figures; {summary['flown_this_run']} flights "
         f"flown in {time.perf_counter() - t0:.0f} s",

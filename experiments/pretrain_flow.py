@@ -17,63 +17,38 @@ parameters (temporal_stack.msgpack / .json, read by train_introspection.py) into
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
 
-from introspect_jax.cli import (
-    add_config_args,
-    add_distributed_args,
-    default_workdir,
-    init_distributed,
-    resolve_config,
-)
-from introspect_jax.runs.pretrain import (
-    DEFAULT_DATA_ROOT,
-    DatasetPaths,
-    PretrainConfig,
-    preset,
-    run_pretraining,
-)
-
-
-def _dataset(parser, name: str, root: str, splits: str):
-    if not root and not splits:
-        return None
-    if not root or not splits:
-        parser.error(f"--{name}-root and --{name}-splits go together")
-    for flag, p in ((f"--{name}-root", root), (f"--{name}-splits", splits)):
-        if not os.path.isdir(p):
-            parser.error(f"{flag}: no such folder: {p}")
-    return DatasetPaths(videos=root, splits=splits)
+from introspect_jax.cli import make_parser, setup
+from introspect_jax.runs import pretrain
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_config_args(parser)
-    add_distributed_args(parser)
-    parser.add_argument("--ucf101-root", default="", help="the UCF-101 video folder")
-    parser.add_argument("--ucf101-splits", default="", help="the ucfTrainTestlist folder")
-    parser.add_argument("--hmdb51-root", default="", help="the HMDB-51 video folder")
-    parser.add_argument("--hmdb51-splits", default="", help="the testTrainMulti_7030_splits folder")
+    parser = make_parser(__doc__, data=True)
+    for name, videos, splits in (
+        ("ucf101", "UCF-101 video", "ucfTrainTestlist"),
+        ("hmdb51", "HMDB-51 video", "testTrainMulti_7030_splits"),
+    ):
+        parser.add_argument(f"--{name}-root", default="", help=f"the {videos} folder")
+        parser.add_argument(f"--{name}-splits", default="", help=f"the {splits} folder")
     parser.add_argument("--split", type=int, choices=(1, 2, 3), default=None, help="split (1)")
     parser.add_argument("--flow-store", default="", help="flow store root (one folder per dataset)")
-    parser.add_argument(
-        "--data-root", default=DEFAULT_DATA_ROOT, help="built-in data and default flow store"
-    )
-    args = parser.parse_args(argv)
-    init_distributed(args)  # several processes: before any JAX work
-    cfg = resolve_config(args, PretrainConfig, preset)
+    args, cfg, workdir = setup(parser, argv, pretrain.Config, pretrain.preset, "pretrain_flow")
     if args.split is not None:
         cfg = cfg.replace(split=args.split)
     datasets = {}
-    for name in ("ucf101", "hmdb51"):
-        d = _dataset(parser, name, getattr(args, f"{name}_root"), getattr(args, f"{name}_splits"))
-        if d is not None:
-            datasets[name] = d
-    workdir = args.workdir or default_workdir("pretrain_flow", args.preset)
-    _, result = run_pretraining(
+    for name in pretrain.DATASETS:
+        root, splits = getattr(args, f"{name}_root"), getattr(args, f"{name}_splits")
+        if bool(root) != bool(splits):
+            parser.error(f"--{name}-root and --{name}-splits go together")
+        for flag, p in ((f"--{name}-root", root), (f"--{name}-splits", splits)):
+            if p and not os.path.isdir(p):
+                parser.error(f"{flag}: no such folder: {p}")
+        if root:
+            datasets[name] = pretrain.DatasetPaths(videos=root, splits=splits)
+    _, result = pretrain.run(
         cfg,
         workdir,
         datasets=datasets or None,

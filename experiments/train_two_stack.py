@@ -1,8 +1,8 @@
 """Train the two-stack AlexNet on the built-in synthetic motion data (or resume a run).
 
     python experiments/train_two_stack.py                      # demo preset, a few CPU minutes
-    python experiments/train_two_stack.py --preset smoke       # seconds
-    python experiments/train_two_stack.py --preset paper --spatial-weights bvlc_alexnet.npy
+    python experiments/train_two_stack.py --config smoke       # seconds
+    python experiments/train_two_stack.py --config paper --spatial-weights bvlc_alexnet.npy
 
 Writes checkpoints, config.json, TensorBoard logs (tb/) and metrics.jsonl to --workdir
 (default checkpoints/two_stack/<preset>); run it again with the same --workdir to resume.
@@ -10,24 +10,15 @@ Writes checkpoints, config.json, TensorBoard logs (tb/) and metrics.jsonl to --w
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
-from introspect_jax.cli import (
-    add_config_args,
-    add_distributed_args,
-    default_workdir,
-    init_distributed,
-    resolve_config,
-)
-from introspect_jax.runs.two_stack import TwoStackTrainConfig, preset, train_two_stack
+from introspect_jax.cli import make_parser, setup
+from introspect_jax.runs import two_stack
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    add_config_args(parser)
-    add_distributed_args(parser)
+    parser = make_parser(__doc__)
     parser.add_argument(
         "--spatial-weights",
         default="",
@@ -36,15 +27,12 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument(
         "--spatial-weights-layout", default="", choices=["", "caffe", "torchvision"]
     )
-    args = parser.parse_args(argv)
-    init_distributed(args)  # several processes: before any JAX work
-    cfg = resolve_config(args, TwoStackTrainConfig, preset)
+    args, cfg, workdir = setup(parser, argv, two_stack.Config, two_stack.preset, "two_stack")
     if args.spatial_weights:
         cfg = cfg.replace(spatial_weights=args.spatial_weights)
     if args.spatial_weights_layout:
         cfg = cfg.replace(spatial_weights_layout=args.spatial_weights_layout)
-    workdir = args.workdir or default_workdir("two_stack", args.preset)
-    _, metrics = train_two_stack(cfg, workdir, progress=not args.no_progress)
+    _, metrics = two_stack.run(cfg, workdir, progress=not args.no_progress)
     print(json.dumps({"workdir": workdir, "eval": metrics}, indent=2))
     return metrics
 

@@ -1,7 +1,22 @@
-"""Shared command-line plumbing of the experiment scripts: presets, ``--set``, work dirs, and
-the flags that join a multi-process run (``--coordinator-address``, ``--num-processes``,
-``--process-id``; each falls back to ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` /
-``JAX_PROCESS_ID``, then to SLURM's variables, see :mod:`introspect_jax.parallel`)."""
+"""The experiment scripts' shared command line: one set of flags, one default data folder.
+
+Every script in ``experiments/`` takes the same flags, made here by :func:`make_parser`:
+
+* ``--config NAME|FILE`` (a preset, ``smoke`` / ``demo`` / ``paper``, or a config JSON file;
+  ``--preset NAME`` is the same for names), ``--set key.sub=value`` (any config field, repeated),
+  ``--workdir`` (the run folder; the same folder resumes the run; default
+  ``checkpoints/<run>/<preset>``), ``--no-progress``;
+* ``--coordinator-address``, ``--num-processes``, ``--process-id``: join a multi-process run
+  (each falls back to ``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID``,
+  then to SLURM's variables, see :mod:`introspect_jax.parallel`);
+* ``--data-root`` for the scripts that use data: built-in data and default flow stores live
+  under it (default ``checkpoints/data``): ``forest/<preset>`` (the simulated forest of
+  ``make_forest.py`` and ``train_introspection.py``), ``builtin_actions`` and
+  ``builtin_flow_store`` (``pretrain_flow.py``), ``flow_store[_demo]`` (``extract_flow.py``).
+
+:func:`setup` parses, joins the processes (before any JAX work), resolves the config and the
+run folder; a bad flag or config exits with a message naming it.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +26,7 @@ from collections.abc import Callable
 from typing import TypeVar
 
 from introspect_jax.configs import PRESETS, Config, override
+from introspect_jax.runs import DATA_ROOT, default_workdir
 
 C = TypeVar("C", bound=Config)
 
@@ -62,6 +78,25 @@ def add_distributed_args(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def make_parser(doc: str, *, data: bool = False) -> argparse.ArgumentParser:
+    """The parser every experiment script starts from: the config flags, the distributed
+    flags and, with ``data``, ``--data-root``. ``doc`` is the script's docstring (its first
+    paragraph is the description, the rest the epilog)."""
+    head, _, rest = doc.strip().partition("\n\n")
+    parser = argparse.ArgumentParser(
+        description=head, epilog=rest, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    add_config_args(parser)
+    add_distributed_args(parser)
+    if data:
+        parser.add_argument(
+            "--data-root",
+            default=DATA_ROOT,
+            help="built-in data and default flow stores go here (default %(default)s)",
+        )
+    return parser
+
+
 def init_distributed(args: argparse.Namespace) -> bool:
     """Joins the multi-process run the flags (or the environment) ask for, before any JAX
     work; returns whether there are several processes. A bad setting exits naming it."""
@@ -93,6 +128,20 @@ def resolve_config(args: argparse.Namespace, cls: type[C], preset_fn: Callable[[
         raise SystemExit(str(e)) from e
 
 
-def default_workdir(experiment: str, preset: str) -> str:
-    """``checkpoints/<experiment>/<preset>`` under the current directory."""
-    return os.path.join("checkpoints", experiment, preset)
+def setup(
+    parser: argparse.ArgumentParser,
+    argv: list[str] | None,
+    cls: type[C],
+    preset_fn: Callable[[str], C],
+    experiment: str,
+) -> tuple[argparse.Namespace, C, str]:
+    """Parses ``argv``, joins the processes, resolves the config and the run folder.
+
+    Returns:
+      ``(args, cfg, workdir)``; ``workdir`` is ``--workdir`` or
+      :func:`default_workdir(experiment, preset) <default_workdir>`.
+    """
+    args = parser.parse_args(argv)
+    init_distributed(args)  # several processes: before any JAX work
+    cfg = resolve_config(args, cls, preset_fn)
+    return args, cfg, args.workdir or default_workdir(experiment, args.preset)

@@ -158,6 +158,18 @@ def barrier(name: str) -> None:
         multihost_utils.sync_global_devices(name)
 
 
+def run_on_main_process(name: str, fn, *args, **kwargs):
+    """Runs ``fn(*args, **kwargs)`` in process 0 while the others wait at the barrier
+    ``name`` (built-in data written once, on a filesystem every process reads).
+
+    Returns:
+      ``fn``'s result in process 0, None in the others (after the barrier, when it is done).
+    """
+    result = fn(*args, **kwargs) if is_main_process() else None
+    barrier(name)
+    return result
+
+
 def gather_objects(obj: Any) -> list[Any]:
     """Every process's JSON-able ``obj``, in process order (a collective: all must call it)."""
     if jax.process_count() == 1:

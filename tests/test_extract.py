@@ -127,12 +127,12 @@ def test_cli_resumes_after_kill(tmp_path):
     args = [
         "--input",
         str(tmp_path / "videos"),
-        "--output",
+        "--workdir",
         str(out),
-        "--batch-size",
-        "1",
-        "--workers",
-        "1",
+        "--set",
+        "batch_size=1",
+        "--set",
+        "workers=1",
         "--no-progress",
         "--set",
         "tvl1.nscales=2",
@@ -188,9 +188,10 @@ def test_cli_on_sequences_on_disk(tmp_path, capsys):
         write_sequence(seq, tmp_path / "seqs" / seq.name)
     out = tmp_path / "store"
     cli = _load_cli()
-    args = ["--sequences", str(tmp_path / "seqs"), "--output", str(out), "--method", "dis"]
-    assert cli.main([*args, "--workers", "0", "--no-progress"]) == 0
+    args = ["--sequences", str(tmp_path / "seqs"), "--workdir", str(out), "--set", "method=dis"]
+    assert cli.main([*args, "--set", "workers=0", "--no-progress"]) == 0
     assert "2 done, 0 already complete, 0 failed" in capsys.readouterr().out
     assert codec.read_video_flows(out / "demo_001").shape == (2, 32, 48, 2)
-    with pytest.raises(FileNotFoundError, match="neither a sequence"):
-        cli.main(["--sequences", str(tmp_path / "store"), "--output", str(out)])
+    with pytest.raises(SystemExit):
+        cli.main(["--sequences", str(tmp_path / "store"), "--workdir", str(out)])
+    assert "neither a sequence" in capsys.readouterr().err

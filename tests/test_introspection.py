@@ -380,7 +380,7 @@ def test_online_example_script(smoke_run):
 
     _, root, _, _ = smoke_run
     out = _load("introspect_online").main(
-        ["--run", str(root / "run"), "--data-root", str(root / "forest"), "--no-progress"]
+        ["--workdir", str(root / "run"), "--data-root", str(root / "forest"), "--no-progress"]
     )
     assert len(out["scores"]) == 10 and all(0 <= x <= 1 for x in out["scores"])
     assert out["alerts"] == [i for i, x in enumerate(out["scores"]) if x > 0.5]

@@ -21,18 +21,19 @@ import numpy as np
 import parallel_worker as worker
 import pytest
 
+from introspect_jax import parallel
 from introspect_jax.cli import init_distributed
 from introspect_jax.data.loader import StepExamples, step_batches
 from introspect_jax.models.alexnet import MultiHeadTemporal
+from introspect_jax.runs import pretrain
 from introspect_jax.train import (
     Checkpointer,
     LoopConfig,
     MetricsWriter,
+    OptimConfig,
     TrainState,
     make_optimizer,
     make_train_step,
-    parallel,
-    pretrain,
     train_loop,
 )
 
@@ -53,7 +54,12 @@ def test_sharded_step_equals_single_device_step_and_compiles_once():
     params = jax.device_get(
         model.init(jax.random.PRNGKey(0), jnp.zeros((1, S, S, 2 * L)))["params"]
     )
-    opt = make_optimizer(cfg.optim)
+    # SGD, not the preset's Adam: Adam divides by the gradient's running size, so a rounding
+    # difference in a gradient that is ~0 becomes a full-size step of either sign. SGD carries
+    # the gradient's error into the parameters linearly (see the comparison below).
+    opt = make_optimizer(
+        OptimConfig(name="sgd", learning_rate=1e-3, weight_decay=0.0, schedule="constant")
+    )
     loss_fn = pretrain.make_loss_fn(model, cfg.bound)  # dropout on: the masks must agree too
     rng = np.random.default_rng(0)
     batches = [
@@ -83,8 +89,20 @@ def test_sharded_step_equals_single_device_step_and_compiles_once():
     assert int(s2.step) == 3
     leaf = s2.params["temporal"]["conv1"]["kernel"]
     assert leaf.sharding.is_fully_replicated and len(leaf.sharding.device_set) == 2
-    for a, b in zip(jax.tree.leaves(s1), jax.tree.leaves(s2), strict=True):
-        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-6)
+    # The sharded gradient sums the 4 examples' terms in another order (two partial sums and an
+    # all-reduce): its float32 error is a few eps of the gradient's scale, so after 3 steps
+    # each parameter may differ by ~1e-6 of its leaf's total update (measured <= 2.5e-6 with
+    # 3 seeds; 3e-5 allowed), plus a few ulp of the parameter itself from the update's rounding.
+    eps = np.finfo(np.float32).eps
+    for p0, a, b in zip(
+        jax.tree.leaves(params), jax.tree.leaves(s1.params), jax.tree.leaves(s2.params), strict=True
+    ):
+        a, b = np.asarray(a), np.asarray(b)
+        scale = np.abs(a - np.asarray(p0)).max()
+        np.testing.assert_allclose(b, a, rtol=8 * eps, atol=3e-5 * scale)
+    for a, b in zip(jax.tree.leaves(s1.opt_state), jax.tree.leaves(s2.opt_state), strict=True):
+        a, b = np.asarray(a), np.asarray(b)  # momentum = a sum of the same gradients
+        np.testing.assert_allclose(b, a, rtol=8 * eps, atol=3e-5 * np.abs(a).max())
 
 
 def test_batch_size_must_divide_by_the_devices(tmp_path):
@@ -175,8 +193,9 @@ def test_importing_the_entry_points_does_no_jax_work():
     scripts and the library may not start the backend (a module-level ``jnp`` constant did)."""
     code = (
         "import importlib.util, sys\n"
-        "for name in ('pretrain_flow', 'train_introspection', 'extract_flow', 'train_two_stack'):\n"
-        "    spec = importlib.util.spec_from_file_location(name, f'{sys.argv[1]}/{name}.py')\n"
+        "import pathlib\n"
+        "for path in sorted(pathlib.Path(sys.argv[1]).glob('*.py')):\n"
+        "    spec = importlib.util.spec_from_file_location(path.stem, path)\n"
         "    spec.loader.exec_module(importlib.util.module_from_spec(spec))\n"
         "from jax._src import xla_bridge\n"
         "print('initialised', xla_bridge.backends_are_initialized())\n"

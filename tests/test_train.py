@@ -10,6 +10,7 @@ import optax
 import pytest
 
 from introspect_jax.models.alexnet import StackConfig
+from introspect_jax.runs import two_stack
 from introspect_jax.train import (
     Checkpointer,
     CheckpointMismatchError,
@@ -22,7 +23,6 @@ from introspect_jax.train import (
     make_schedule,
     make_train_step,
     train_loop,
-    two_stack,
 )
 
 
@@ -160,12 +160,12 @@ def test_nan_loss_stops_with_last_good_checkpoint_intact(tmp_path):
 
 def test_checkpoint_rejects_other_model_and_shapes(tmp_path):
     cfg = two_stack.preset("smoke")
-    two_stack.train_two_stack(
+    two_stack.run(
         cfg.replace(loop=cfg.loop.replace(total_steps=3)), tmp_path, progress=False
     )
     wider = cfg.replace(model=cfg.model.replace(spatial=StackConfig(width=0.25, fc_dim=64)))
     with pytest.raises(CheckpointMismatchError, match=r"config 'model' differs"):
-        two_stack.train_two_stack(wider, tmp_path, progress=False)
+        two_stack.run(wider, tmp_path, progress=False)
     # Same config, but a state of other shapes (e.g. code changed): names the parameter.
     ck = Checkpointer(tmp_path, config=cfg.to_dict())
     model, init_fn = two_stack.make_init_fn(wider)
@@ -178,7 +178,7 @@ def test_checkpoint_rejects_other_model_and_shapes(tmp_path):
 
 def test_two_stack_smoke_run_logs_and_resumes(tmp_path):
     cfg = two_stack.preset("smoke")
-    state, ev = two_stack.train_two_stack(cfg, tmp_path, progress=False)
+    state, ev = two_stack.run(cfg, tmp_path, progress=False)
     assert int(state.step) == cfg.loop.total_steps
     assert set(ev) == {"loss", "accuracy"} and np.isfinite(ev["loss"])
     saved = json.loads((tmp_path / "config.json").read_text())
@@ -188,7 +188,7 @@ def test_two_stack_smoke_run_logs_and_resumes(tmp_path):
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(tmp_path / "tb"))
     assert Checkpointer(tmp_path).all_steps() == [3, 6]
     longer = cfg.replace(loop=cfg.loop.replace(total_steps=8))
-    state2, _ = two_stack.train_two_stack(longer, tmp_path, progress=False)
+    state2, _ = two_stack.run(longer, tmp_path, progress=False)
     assert int(state2.step) == 8
 
 

@@ -83,7 +83,7 @@ def test_run_vo_bad_input():
 
 @pytest.mark.slow
 def test_forest_sequence_tracking_and_failure_modes():
-    world = pytest.importorskip("introspect_jax.world")
+    from introspect_jax import world
     from introspect_jax.world.flight import FlightConfig
 
     flight = FlightConfig(events=("fast_yaw",), lead_in_s=1.5, cruise_s=(1.0, 1.0))

@@ -561,14 +561,12 @@ def test_make_forest_writes_splits_and_resumes(tmp_path):
     spec.loader.exec_module(mod)
     out = tmp_path / "ds"
     argv = [
-        "--out",
+        "--config",
+        "smoke",
+        "--workdir",
         str(out),
-        "--sequences",
-        "3",
-        "--frames",
-        "3",
-        "--size",
-        "96x72",
+        "--set",
+        "num_frames=3",
         "--no-progress",
     ]
     assert mod.main(argv) == 0

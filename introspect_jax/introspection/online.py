@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -120,6 +121,13 @@ class Introspector:
             config.data.extract.bound,
         )
         self._step = jax.jit(self._pure_step)
+        if config.data.extract.method != "tvl1":
+            warnings.warn(
+                f"the run's flow store was made with {config.data.extract.method!r}; the online "
+                "introspector computes TV-L1 flow (the one method it can run inside its jitted "
+                "step), so its flow stacks differ from the training ones",
+                stacklevel=2,
+            )
         self.state: IntrospectorState | None = None
         self.last_scores: np.ndarray | None = None
 
@@ -151,15 +159,20 @@ class Introspector:
     # -- the pure step ------------------------------------------------------------------------
 
     def initial_state(self) -> IntrospectorState:
+        """Before the first frame: no previous frame, a stack of zero flow (its level, 127.5)."""
         w, h = self.config.data.flow_size
         L = self.config.model.flow_length
         return IntrospectorState(
             jnp.zeros((h, w), jnp.float32),
-            jnp.zeros((L, h, w, 2), jnp.float32),
+            jnp.full((L, h, w, 2), 127.5, jnp.float32),
             jnp.zeros((), jnp.int32),
         )
 
-    def _pure_step(self, params, state: IntrospectorState, rgb: jax.Array):
+    def network_inputs(self, state: IntrospectorState, rgb: jax.Array):
+        """The pure, traceable front half of the step: ``(state, rgb float32 (H, W, 3)) ->
+        (state, {"frame": (S, S, 3), "flow": (S, S, 2L)})``, the network inputs on the uint8
+        scale of the training pipeline's (:class:`~introspect_jax.introspection.dataset.
+        FrameReader`) as float: the same frame, the same stack of flow-store levels."""
         cfg = self.config
         w, h = cfg.data.flow_size
         S = cfg.model.image_size
@@ -171,13 +184,15 @@ class Introspector:
         first = jnp.broadcast_to(level[None], state.flows.shape)
         flows = jnp.where(state.count == 1, first, jnp.where(state.count > 1, pushed, state.flows))
         new_state = IntrospectorState(grey, flows, state.count + 1)
-        # Network inputs on the stored grey-level scale (prepare_inputs dequantises), made as
-        # the dataset's reader makes them: interleaved x1 y1 x2 y2 ..., area-resized, rounded.
+        # As the dataset's reader makes them: interleaved x1 y1 x2 y2 ..., area-resized, rounded.
         q = jnp.transpose(flows, (1, 2, 0, 3)).reshape(h, w, -1)
         q = jnp.round(jnp.clip(resize_area(q, (S, S)), 0.0, 255.0))
-        frame = resize_area(rgb, (S, S))
-        frame = jnp.round(jnp.clip(frame, 0.0, 1.0) * 255.0)
-        batch = {"frame": frame[None], "flow": q[None]}
+        frame = jnp.round(jnp.clip(resize_area(rgb, (S, S)), 0.0, 1.0) * 255.0)
+        return new_state, {"frame": frame, "flow": q}
+
+    def _pure_step(self, params, state: IntrospectorState, rgb: jax.Array):
+        new_state, inputs = self.network_inputs(state, rgb)
+        batch = jax.tree.map(lambda x: x[None], inputs)
         _, fc8 = self._forward(params["net"], batch, None, False)
         scores = IM.scores(params["regressors"], fc8, self.systems)[0]
         return new_state, scores

@@ -33,6 +33,7 @@ from introspect_jax.models.alexnet import (
     CONV_NAMES,
     FC_NAMES,
     StackConfig,
+    TwoStackConfig,
     abstract_stack_params,
     stack_input_size,
 )
@@ -225,6 +226,23 @@ def merge_stack_params(params: Any, pretrained: Mapping[str, Any], stack: str) -
         new_stack[layer] = new_leaves
     out = dict(params)
     out[stack] = new_stack
+    return out
+
+
+def load_spatial_stack(path: str | os.PathLike, layout: str, model: TwoStackConfig) -> dict:
+    """ImageNet AlexNet conv1-5 from ``path`` for the spatial stack of a two-stack ``model``
+    (:func:`load_imagenet_weights` at the model's stack config and input size)."""
+    return load_imagenet_weights(path, layout, config=model.spatial, image_size=model.image_size)
+
+
+def with_pretrained_stacks(params: Mapping[str, Any], *, spatial=None, temporal=None) -> dict:
+    """A two-stack network's ``params`` with the given pretrained stacks merged in
+    (:func:`merge_stack_params`; None leaves that stack as initialised)."""
+    out = dict(params)
+    if spatial is not None:
+        out = merge_stack_params(out, spatial, "spatial")
+    if temporal is not None:
+        out = merge_stack_params(out, temporal, "temporal")
     return out
 
 

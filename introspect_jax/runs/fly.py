@@ -1,10 +1,11 @@
 """The flight experiment of Fig. 6 / Fig. 7: distance per intervention with and without
 introspection, in low- and high-density forests.
 
-``run_flights(cfg, workdir)`` flies every (density, seed, condition) of a :class:`FlyConfig`
+``run(cfg, workdir)`` flies every (density, seed, condition) of a :class:`FlyConfig`
 (the conditions of one (density, seed) fly the same forest with the same camera-noise stream:
-a paired comparison), each flight with its own progress bar, in ``workers`` processes, and
-writes into ``workdir``:
+a paired comparison), each flight with its own progress bar, in ``workers`` processes (and, in a
+multi-process run, split between the processes, :func:`introspect_jax.parallel.process_share`;
+process 0 writes the summary and figures), and writes into ``workdir``:
 
 * ``config.json``: the resolved :class:`FlyConfig`;
 * ``flights/<condition>_<density>_s<seed>.json`` (+ ``.npz`` with its frame strips): one
@@ -37,6 +38,7 @@ from typing import Any
 import numpy as np
 import tqdm
 
+from introspect_jax import parallel
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.introspection.metrics import auroc
 from introspect_jax.introspection.online import (
@@ -99,6 +101,9 @@ class FlyConfig(Config):
             raise ValueError("FlyConfig: seeds and workers must be >= 1")
         if not 0.0 < self.confidence < 1.0:
             raise ValueError("FlyConfig.confidence must be in (0, 1)")
+
+
+Config = FlyConfig
 
 
 def preset(name: str) -> FlyConfig:
@@ -241,7 +246,7 @@ def _pool_task(task: dict) -> dict:
     return _fly_task(task)
 
 
-def run_flights(
+def run(
     cfg: FlyConfig, workdir: str | os.PathLike, *, progress: bool = True
 ) -> dict[str, Any]:
     """Flies (or resumes) every flight of ``cfg`` into ``workdir``; writes the summary and
@@ -254,7 +259,8 @@ def run_flights(
         _check_introspector(cfg)
     fdir = root / "flights"
     fdir.mkdir(parents=True, exist_ok=True)
-    (root / "config.json").write_text(cfg.to_json())
+    if parallel.is_main_process():
+        (root / "config.json").write_text(cfg.to_json())
     tasks, done = [], {}
     # Costly conditions first, so that the processes finish together.
     order = sorted(cfg.conditions, key=lambda c: ("vo+introspection", "vo", "exact").index(c))
@@ -278,8 +284,11 @@ def run_flights(
                         "progress": progress,
                     }
                 )
-    if done:
+    if done and parallel.is_main_process():
         print(f"fly: {len(done)} finished flights found in {fdir}, {len(tasks)} to fly", flush=True)
+    tasks = parallel.process_share(tasks)  # several processes: each flies its own flights
+    progress = progress and parallel.is_main_process()
+    tasks = [dict(t, progress=progress) for t in tasks]
     workers = min(cfg.workers, len(tasks))
     if workers <= 1:
         for task in tqdm.tqdm(tasks, desc="flights", disable=not progress or len(tasks) < 2):
@@ -293,11 +302,13 @@ def run_flights(
                 results, total=len(tasks), desc="flights", position=0, disable=not progress
             ):
                 done[r["name"]] = r["summary"]
+    flown = sum(parallel.gather_objects(len(tasks)))  # every process's flights (a barrier)
     summary = summarise(cfg, root)
     summary["wall_s_this_run"] = round(time.perf_counter() - t_start, 1)
-    summary["flown_this_run"] = len(tasks)
-    (root / "flights.json").write_text(json.dumps(summary, indent=1, allow_nan=False))
-    plot_all(cfg, root, summary)
+    summary["flown_this_run"] = flown
+    if parallel.is_main_process():
+        (root / "flights.json").write_text(json.dumps(summary, indent=1, allow_nan=False))
+        plot_all(cfg, root, summary)
     return summary
 
 

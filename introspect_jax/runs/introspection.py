@@ -1,6 +1,6 @@
 """The main job: from sequences to a trained introspection model and its evaluation (§III, §V).
 
-``run_introspection(cfg, workdir, ...)``:
+``run(cfg, workdir, ...)`` (``Config``: :class:`~introspect_jax.introspection.config.IntrospectionConfig`):
 
 1. sequences: the built-in forest dataset (written once under ``data_root``, or reused), or
    the user's (our format, TUM RGB-D, KITTI), split by contiguous sequences;
@@ -41,7 +41,6 @@ import numpy as np
 
 from introspect_jax import parallel
 from introspect_jax.configs import check_preset
-from introspect_jax.data.formats import read_sequence
 from introspect_jax.data.loader import iterate, step_batches
 from introspect_jax.introspection import dataset as D
 from introspect_jax.introspection import metrics as M
@@ -51,6 +50,7 @@ from introspect_jax.introspection.online import save_introspector
 from introspect_jax.models import regressor as hinge
 from introspect_jax.models.alexnet import StackConfig, TwoStackAlexNet, TwoStackConfig, tiny_stack
 from introspect_jax.models.weights import (
+    TEMPORAL_STACK_FILE,
     WeightFileError,
     load_imagenet_weights,
     load_temporal_stack,
@@ -58,10 +58,12 @@ from introspect_jax.models.weights import (
 )
 from introspect_jax.perception.depth_cnn import DepthCNNConfig
 from introspect_jax.perception.patch_regression import PatchRegressionConfig
+from introspect_jax.runs import default_workdir, forest
 from introspect_jax.train.loop import LoopConfig, train_loop
 from introspect_jax.train.optim import OptimConfig, make_optimizer
 from introspect_jax.train.state import TrainState
-from introspect_jax.world.dataset import DatasetConfig, sequence_entries, write_dataset
+
+Config = IntrospectionConfig
 
 
 def preset(name: str) -> IntrospectionConfig:
@@ -86,7 +88,7 @@ def preset(name: str) -> IntrospectionConfig:
             loop=LoopConfig(
                 total_steps=4, batch_size=4, log_every=2, eval_every=0, checkpoint_every=2
             ),
-            forest=DatasetConfig(num_sequences=3, num_frames=10, image_size=(96, 72)),
+            forest=forest.preset("smoke"),
             workers=0,
             eval_batch=8,
         )
@@ -107,7 +109,7 @@ def preset(name: str) -> IntrospectionConfig:
             loop=LoopConfig(
                 total_steps=steps, batch_size=16, log_every=20, eval_every=0, checkpoint_every=100
             ),
-            forest=DatasetConfig(num_sequences=9, num_frames=80, image_size=(160, 120)),
+            forest=forest.preset("demo"),
         )
     steps = 30_000
     return IntrospectionConfig(
@@ -119,7 +121,7 @@ def preset(name: str) -> IntrospectionConfig:
         loop=LoopConfig(
             total_steps=steps, batch_size=128, log_every=100, eval_every=0, checkpoint_every=2000
         ),
-        forest=DatasetConfig(num_sequences=60, num_frames=1000, val_fraction=1 / 6),
+        forest=forest.preset("paper"),
         C=3e-5,
         workers=8,
         prefetch=4,
@@ -129,20 +131,6 @@ def preset(name: str) -> IntrospectionConfig:
 
 # ---------------------------------------------------------------------------------------------
 # Sequences and initial weights.
-
-
-def builtin_sequences(data_root: str | os.PathLike, cfg: IntrospectionConfig, *, progress=True):
-    """Writes (or reuses) the built-in forest dataset; returns ``(train, val)`` sequences.
-
-    Process 0 writes it; the others wait for it, then read it."""
-    root = Path(data_root)
-    if parallel.is_main_process():
-        write_dataset(root, cfg.forest, progress=progress)
-    parallel.barrier("forest dataset")
-    entries = sequence_entries(cfg.forest)
-    train = [read_sequence(root / e["name"]) for e in entries if e["split"] == "train"]
-    val = [read_sequence(root / e["name"]) for e in entries if e["split"] == "val"]
-    return train, val
 
 
 def temporal_init(path: str | os.PathLike, cfg: IntrospectionConfig) -> dict:
@@ -162,23 +150,34 @@ def temporal_init(path: str | os.PathLike, cfg: IntrospectionConfig) -> dict:
     return params
 
 
+def temporal_source(path: str, preset_name: str, *, disabled: bool = False) -> tuple[str, bool]:
+    """The temporal stack a run starts from, as ``(path, required)``: ``path`` when given
+    (it must fit the model); else, unless ``disabled``, ``pretrain_flow.py``'s default run
+    folder of the same preset when it holds a stack (used only when it fits); else none."""
+    if path or disabled:
+        return path, bool(path)
+    default = default_workdir("pretrain_flow", preset_name)
+    if os.path.isfile(os.path.join(default, TEMPORAL_STACK_FILE)):
+        print(f"temporal stack from {default} (pretrain_flow.py)", file=sys.stderr)
+        return default, False
+    return "", False
+
+
 def make_init_fn(cfg, model, *, imagenet_weights="", imagenet_layout="caffe", temporal=None):
+    """``key -> params``: the network (spatial conv1-5 from ``imagenet_weights`` and the
+    temporal stack from ``temporal`` when given) and, in joint mode, zero regressors."""
     s, L = cfg.model.image_size, cfg.model.flow_length
-    spatial = None
-    if imagenet_weights:
-        spatial = load_imagenet_weights(
-            imagenet_weights, imagenet_layout, config=cfg.model.spatial, image_size=s
-        )
+    spatial = (
+        load_spatial_stack(imagenet_weights, imagenet_layout, cfg.model)
+        if imagenet_weights
+        else None
+    )
     dim = cfg.model.feature_dim
     systems = cfg.data.systems
 
     def init_fn(key):
         net = model.init(key, jnp.zeros((1, s, s, 3)), jnp.zeros((1, s, s, 2 * L)))["params"]
-        if spatial is not None:
-            net = merge_stack_params(net, spatial, "spatial")
-        if temporal is not None:
-            net = merge_stack_params(net, temporal, "temporal")
-        params = {"net": net}
+        params = {"net": with_pretrained_stacks(net, spatial=spatial, temporal=temporal)}
         if cfg.mode == "joint":
             params["regressors"] = IM.init_regressors(systems, dim)
         return params
@@ -308,13 +307,13 @@ def timing_table(params, forward, cfg: IntrospectionConfig, perception_spf: dict
 # The whole run.
 
 
-def run_introspection(
+def run(
     cfg: IntrospectionConfig,
     workdir: str | os.PathLike,
     *,
     train_sequences: Sequence | None = None,
     val_sequences: Sequence | None = None,
-    data_root: str | os.PathLike = os.path.join("checkpoints", "data", "forest"),
+    data_dir: str | os.PathLike | None = None,
     imagenet_weights: str = "",
     imagenet_layout: str = "caffe",
     temporal_weights: str = "",
@@ -327,7 +326,8 @@ def run_introspection(
       cfg: the run's config.
       workdir: run folder (see the module docstring).
       train_sequences, val_sequences: the split (both or neither; None = built-in forest).
-      data_root: where the built-in forest dataset is written or reused.
+      data_dir: the folder of the built-in forest dataset ``cfg.forest`` (written or reused;
+        default :func:`introspect_jax.runs.forest.folder` under ``checkpoints/data``).
       imagenet_weights, imagenet_layout: spatial conv1-5 weights file and its layout.
       temporal_weights: a ``pretrain_flow.py`` run folder (or its ``temporal_stack.msgpack``).
       temporal_required: a temporal stack that does not fit the model is an error (else it is
@@ -340,7 +340,10 @@ def run_introspection(
     if (train_sequences is None) != (val_sequences is None):
         raise ValueError("give both train_sequences and val_sequences, or neither")
     if train_sequences is None:
-        train_sequences, val_sequences = builtin_sequences(data_root, cfg, progress=progress)
+        data_dir = forest.folder(cfg.forest) if data_dir is None else data_dir
+        train_sequences, val_sequences = forest.builtin_sequences(
+            cfg.forest, data_dir, progress=progress
+        )
     if not train_sequences or not val_sequences:
         raise ValueError("need at least one training and one validation sequence")
     if imagenet_weights:

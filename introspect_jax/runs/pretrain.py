@@ -61,7 +61,7 @@ from introspect_jax.models.alexnet import (
     tiny_stack,
 )
 from introspect_jax.models.weights import save_temporal_stack
-from introspect_jax.train.loop import LoopConfig, train_loop
+from introspect_jax.train.loop import LastEval, LoopConfig, train_loop
 from introspect_jax.train.optim import OptimConfig, make_optimizer
 from introspect_jax.train.state import TrainState
 
@@ -101,6 +101,9 @@ class PretrainConfig(Config):
             raise ValueError(f"PretrainConfig.mix: one weight per dataset {DATASETS}")
         if self.eval_stacks < 1 or self.eval_chunk < 1:
             raise ValueError("PretrainConfig: eval_stacks and eval_chunk must be >= 1")
+
+
+Config = PretrainConfig
 
 
 def preset(name: str) -> PretrainConfig:
@@ -319,17 +322,17 @@ def builtin_paths(data_root: str | os.PathLike, cfg: PretrainConfig, *, progress
 
     Process 0 writes it; the others wait, then find it written."""
     root = Path(data_root) / "builtin_actions"
-    if parallel.is_main_process():
-        write_builtin_actions(root, cfg.builtin, progress=progress)
-    parallel.barrier("builtin actions")
-    p = write_builtin_actions(root, cfg.builtin, progress=False)
+    p = parallel.run_on_main_process(
+        "builtin actions", write_builtin_actions, root, cfg.builtin, progress=progress
+    )
+    p = p or write_builtin_actions(root, cfg.builtin, progress=False)  # written: its paths
     return {
         "ucf101": DatasetPaths(str(p["ucf101_videos"]), str(p["ucf101_splits"])),
         "hmdb51": DatasetPaths(str(p["hmdb51_videos"]), str(p["hmdb51_splits"])),
     }
 
 
-def run_pretraining(
+def run(
     cfg: PretrainConfig,
     workdir: str | os.PathLike,
     *,
@@ -413,13 +416,9 @@ def run_pretraining(
             prefetch=cfg.prefetch,
         )
 
-    last_eval: dict[str, float] = {}
-
-    def eval_fn(state: TrainState) -> dict[str, float]:
-        out = evaluate(state.params, model, test_videos, cfg, progress=progress)
-        last_eval.clear()
-        last_eval.update(out)
-        return out
+    eval_fn = LastEval(
+        lambda state: evaluate(state.params, model, test_videos, cfg, progress=progress)
+    )
 
     state = train_loop(
         workdir=workdir,
@@ -433,8 +432,7 @@ def run_pretraining(
         progress=progress,
         desc="pretrain",
     )
-    if not last_eval:  # resumed at the end: evaluate once
-        eval_fn(parallel.local_copy(state))
+    last_eval = eval_fn.final(state)
     chance = {f"{n}/chance_top1": 1.0 / c for n, c in heads}
     result = {**last_eval, **chance, "seconds": time.perf_counter() - t0}
     if not parallel.is_main_process():  # process 0 writes the outputs

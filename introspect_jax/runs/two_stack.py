@@ -2,7 +2,7 @@
 
 ``classification_fns(model)`` gives the pieces the loop needs for any model whose ``apply``
 takes ``(frame, flow)`` and returns ``(logits, intermediates)``: softmax cross-entropy with
-accuracy as the loss function, and the eval metrics. ``train_two_stack(cfg, workdir)`` runs the
+accuracy as the loss function, and the eval metrics. ``run(cfg, workdir)`` runs the
 whole job on the built-in synthetic motion data (``introspect_jax.data.synthetic_motion``),
 optionally starting the spatial stack from ImageNet weights on disk.
 """
@@ -22,8 +22,8 @@ from introspect_jax import parallel
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.data import synthetic_motion
 from introspect_jax.models.alexnet import TwoStackAlexNet, TwoStackConfig, two_stack_preset
-from introspect_jax.models.weights import load_imagenet_weights, merge_stack_params
-from introspect_jax.train.loop import LoopConfig, train_loop
+from introspect_jax.models.weights import load_spatial_stack, with_pretrained_stacks
+from introspect_jax.train.loop import LastEval, LoopConfig, train_loop
 from introspect_jax.train.optim import OptimConfig, make_optimizer
 from introspect_jax.train.state import TrainState
 from introspect_jax.train.steps import make_eval_step
@@ -39,6 +39,9 @@ class TwoStackTrainConfig(Config):
     eval_batches: int = 4  # batches of held-out synthetic data per evaluation
     spatial_weights: str = ""  # optional ImageNet weight file for the spatial conv1-5
     spatial_weights_layout: str = "caffe"  # its layout: "caffe" or "torchvision"
+
+
+Config = TwoStackTrainConfig
 
 
 def preset(name: str) -> TwoStackTrainConfig:
@@ -101,27 +104,21 @@ def make_init_fn(cfg: TwoStackTrainConfig):
     """``key -> params`` of the run's model, with the spatial stack from ImageNet if asked."""
     model = TwoStackAlexNet(cfg.model)
     s, L = cfg.model.image_size, cfg.model.flow_length
-    pretrained = None
-    if cfg.spatial_weights:
-        pretrained = load_imagenet_weights(
-            cfg.spatial_weights,
-            cfg.spatial_weights_layout,
-            config=cfg.model.spatial,
-            image_size=s,
-        )
+    pretrained = (
+        load_spatial_stack(cfg.spatial_weights, cfg.spatial_weights_layout, cfg.model)
+        if cfg.spatial_weights
+        else None
+    )
 
     def init_fn(key):
         frame = jnp.zeros((1, s, s, 3), jnp.float32)
         flow = jnp.zeros((1, s, s, 2 * L), jnp.float32)
-        params = model.init(key, frame, flow)["params"]
-        if pretrained is not None:
-            params = merge_stack_params(params, pretrained, "spatial")
-        return params
+        return with_pretrained_stacks(model.init(key, frame, flow)["params"], spatial=pretrained)
 
     return model, init_fn
 
 
-def train_two_stack(
+def run(
     cfg: TwoStackTrainConfig, workdir: str | os.PathLike, *, progress: bool = True
 ) -> tuple[TrainState, dict[str, float]]:
     """Trains (or resumes) the two-stack classifier; returns the state and final eval metrics."""
@@ -140,9 +137,8 @@ def train_two_stack(
             step += 1
 
     eval_step = make_eval_step(metrics_fn)
-    last_eval: dict[str, float] = {}
 
-    def eval_fn(state: TrainState) -> dict[str, float]:
+    def evaluate(state: TrainState) -> dict[str, float]:
         # Held-out batches (another seed), made on the fly: the same ones at every evaluation.
         ms = [
             jax.device_get(
@@ -155,11 +151,9 @@ def train_two_stack(
             )
             for i in range(cfg.eval_batches)
         ]
-        out = {k: float(np.mean([m[k] for m in ms])) for k in ms[0]}
-        last_eval.clear()
-        last_eval.update(out)
-        return out
+        return {k: float(np.mean([m[k] for m in ms])) for k in ms[0]}
 
+    eval_fn = LastEval(evaluate)
     state = train_loop(
         workdir=workdir,
         loop=cfg.loop,
@@ -172,6 +166,4 @@ def train_two_stack(
         progress=progress,
         desc="two-stack",
     )
-    if not last_eval:  # resumed at the end: evaluate once
-        eval_fn(parallel.local_copy(state))
-    return state, dict(last_eval)
+    return state, eval_fn.final(state)

@@ -60,6 +60,27 @@ class NonFiniteLossError(FloatingPointError):
     """Training produced a NaN or infinite loss or gradient."""
 
 
+class LastEval:
+    """An ``eval_fn`` for :func:`train_loop` that keeps its last result.
+
+    ``final(state)`` is that result, or, when the loop ran no evaluation (a run resumed at its
+    last step), the evaluation of ``state`` done once now.
+    """
+
+    def __init__(self, eval_fn: Callable[[TrainState], dict[str, Any]]):
+        self.eval_fn = eval_fn
+        self.last: dict[str, Any] = {}
+
+    def __call__(self, state: TrainState) -> dict[str, Any]:
+        self.last = dict(self.eval_fn(state))
+        return self.last
+
+    def final(self, state: TrainState) -> dict[str, Any]:
+        if not self.last:
+            self(parallel.local_copy(state))
+        return dict(self.last)
+
+
 def train_loop(
     *,
     workdir: str | os.PathLike,
