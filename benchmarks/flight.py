@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import os
 import time
-from pathlib import Path
 
 import jax
 
@@ -38,10 +37,9 @@ def main(argv=None) -> list[tuple[str, dict]]:
         w, h = (int(x) for x in args.size.lower().split("x"))
     except ValueError:
         p.error(f"--size: expected WIDTHxHEIGHT, got {args.size!r}")
-    from introspect_jax.introspection.online import Introspector
-    from introspect_jax.runs.introspection import INTROSPECTOR_FILE
+    from introspect_jax.introspection.online import Introspector, has_introspector
 
-    if (Path(args.run) / INTROSPECTOR_FILE).is_file():
+    if has_introspector(args.run):
         intro, which = Introspector.load(args.run, system="vo"), args.run
     else:
         intro, which = untrained_introspector(0, "demo"), "untrained demo-preset network"

@@ -27,10 +27,10 @@ import jax
 import numpy as np
 
 from introspect_jax.data.sequence import InMemorySequence
-from introspect_jax.introspection.online import Introspector
+from introspect_jax.introspection.online import Introspector, has_introspector
 from introspect_jax.perception.registry import load_perception, make_perception
+from introspect_jax.runs import DATA_ROOT, forest
 from introspect_jax.runs.introspection import (
-    INTROSPECTOR_FILE,
     IntrospectionConfig,
     preset,
     timing_table,
@@ -80,10 +80,10 @@ def _estimators(run: Path | None, cfg: IntrospectionConfig, seq):
 def main(argv=None) -> list[tuple[str, float]]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--run", default=os.path.join("checkpoints", "introspection", "demo"))
-    p.add_argument("--data-root", default=os.path.join("checkpoints", "data", "forest"))
+    p.add_argument("--data-root", default=DATA_ROOT, help="where the run's forest dataset is")
     p.add_argument("--frames", type=int, default=20)
     args = p.parse_args(argv)
-    run = Path(args.run) if (Path(args.run) / INTROSPECTOR_FILE).is_file() else None
+    run = Path(args.run) if has_introspector(args.run) else None
     if run is not None:
         intro = Introspector.load(run)
         cfg = intro.config
@@ -92,7 +92,7 @@ def main(argv=None) -> list[tuple[str, float]]:
         cfg = preset("demo")
         cfg = cfg.replace(model=cfg.model.replace(num_classes=len(cfg.data.systems) * cfg.num_bins))
         intro = _untrained(cfg)
-    seq = _sequence(cfg, args.frames, Path(args.data_root))
+    seq = _sequence(cfg, args.frames, forest.folder(cfg.forest, args.data_root))
     rows = []
     for system, est in _estimators(run, cfg, seq).items():
         est.run(seq, progress=False)  # warm-up (compilation)

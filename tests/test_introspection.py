@@ -153,6 +153,13 @@ def test_frame_reader_builds_the_documented_inputs(tiny_sequences):
 # The whole run (smoke config), its online introspector and the composed eval step.
 
 
+def _forest(root):
+    """The smoke run's built-in forest (``--data-root root/forest``)."""
+    from introspect_jax.runs import forest, introspection
+
+    return forest.folder(introspection.preset("smoke").forest, root / "forest")
+
+
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     from test_experiments import _load
@@ -236,33 +243,33 @@ def test_train_introspection_names_a_temporal_stack_that_does_not_fit(tmp_path, 
 
 def test_introspector_is_one_jitted_call_and_stacks_as_training(smoke_run):
     from introspect_jax.data.formats import read_sequence
+    from introspect_jax.flow.codec import to_levels
     from introspect_jax.flow.tv_l1 import tvl1
-    from introspect_jax.introspection.online import Introspector, _quantised
+    from introspect_jax.image import resize_area, rgb_to_grey
+    from introspect_jax.introspection.online import Introspector
 
     _, root, _, _ = smoke_run
     intro = Introspector.load(root / "run")
-    seq = read_sequence(sorted((root / "forest").glob("seq_*"))[-1])
+    seq = read_sequence(sorted(_forest(root).glob("seq_*"))[-1])
     scores = [intro.update(seq.rgb(i)) for i in range(4)]
     assert all(0.0 <= s <= 1.0 for s in scores)
     assert intro._step._cache_size() == 1  # one compiled function for every frame
     assert intro.alert == (scores[-1] > 0.5)
-    # The flow buffer after frames 0..3 (L = 4) is [f1, f1, f2, f3], as the dataset stacks it.
+    # The flow buffer after frames 0..3 (L = 4) is [f1, f1, f2, f3], as the dataset stacks it,
+    # on the flow store's levels; the reference resizes the grey frames with OpenCV, as the
+    # flow store's extraction does.
     w, h = intro.config.data.flow_size
-    grey = [
-        jax.image.resize(
-            jnp.asarray(seq.rgb(i)) @ jnp.array([0.299, 0.587, 0.114]),
-            (h, w),
-            "linear",
-            antialias=True,
-        )
-        for i in range(4)
-    ]
+    grey = [jnp.asarray(resize_area(rgb_to_grey(seq.rgb(i)), (w, h))) for i in range(4)]
     f = [None] + [
         tvl1(grey[i - 1], grey[i], config=intro.config.data.extract.tvl1) for i in (1, 2, 3)
     ]
-    q = [None] + [_quantised(x, 20.0) * (40.0 / 255.0) - 20.0 for x in f[1:]]
+    q = [None] + [np.asarray(to_levels(x, intro.config.data.extract.bound)) for x in f[1:]]
     ref = np.stack([q[1], q[1], q[2], q[3]])
-    np.testing.assert_allclose(np.asarray(intro.state.flows), ref, atol=2e-3)
+    # The grey frames differ by float32 rounding between OpenCV and the jitted resize; TV-L1
+    # carries that into the flow continuously, so a level moves by one only where the flow
+    # sits within that error of a level boundary.
+    diff = np.abs(np.asarray(intro.state.flows) - ref)
+    assert diff.max() <= 1 and (diff > 0).mean() < 0.01
     with pytest.raises(ValueError, match="RGB frame"):
         intro.update(np.zeros((4, 4)))
     with pytest.raises(ValueError, match="NaN"):
@@ -301,7 +308,7 @@ def test_composed_eval_step_equals_its_parts(smoke_run):
     }
     model = TwoStackAlexNet(cfg.model)
     forward = IM.make_forward(model, 3, cfg.num_bins, cfg.data.flow_scale, cfg.normalisation)
-    seq = read_sequence(sorted((root / "forest").glob("seq_*"))[-1])
+    seq = read_sequence(sorted(_forest(root).glob("seq_*"))[-1])
     paths, _ = trajectory_library(cfg.data.library)
     frames = [3, 6]
     idep_ref = np.stack([D.inverse_to_depth(seq.stereo_depth(i - 1)) for i in frames])

@@ -52,9 +52,9 @@ from introspect_jax.models.alexnet import StackConfig, TwoStackAlexNet, TwoStack
 from introspect_jax.models.weights import (
     TEMPORAL_STACK_FILE,
     WeightFileError,
-    load_imagenet_weights,
+    load_spatial_stack,
     load_temporal_stack,
-    merge_stack_params,
+    with_pretrained_stacks,
 )
 from introspect_jax.perception.depth_cnn import DepthCNNConfig
 from introspect_jax.perception.patch_regression import PatchRegressionConfig
