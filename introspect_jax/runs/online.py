@@ -1,0 +1,123 @@
+"""The online introspector on a sequence, as a run (``experiments/introspect_online.py``).
+
+``run(cfg, workdir, sequence=...)`` loads the introspector of the introspection run folder
+``workdir`` (:meth:`~introspect_jax.introspection.online.Introspector.load`), feeds the
+sequence's frames one at a time (one jitted call per frame: flow, network, regressors), and
+writes ``scores.json`` (the score of every frame, the alerts, the warm time per frame) and
+``scores.png`` (the scores with the threshold, and the target failure when the run cached it for
+this sequence) into ``workdir``. With no sequence it scores the first validation sequence of the
+run's built-in forest.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from introspect_jax.configs import Config, check_preset
+from introspect_jax.data.formats import open_sequence
+from introspect_jax.introspection.online import Introspector, describe
+from introspect_jax.runs import DATA_ROOT, forest
+
+
+@dataclasses.dataclass(frozen=True)
+class OnlineConfig(Config):
+    """How to score a sequence with a trained introspector."""
+
+    # The system whose score raises the alert ("" = the run's first).
+    system: str = ""
+    # Alert threshold (None = the run's, the paper's 0.5).
+    threshold: float | None = None
+    # Score at most this many frames (0 = all).
+    max_frames: int = 0
+
+    def __post_init__(self):
+        if self.max_frames < 0:
+            raise ValueError(f"OnlineConfig.max_frames must be >= 0, got {self.max_frames}")
+
+
+Config = OnlineConfig
+
+
+def preset(name: str) -> OnlineConfig:
+    """The same scoring for every preset (the preset names the introspection run folder)."""
+    check_preset(name)
+    return OnlineConfig()
+
+
+def default_sequence(intro: Introspector, data_root: str | os.PathLike = DATA_ROOT) -> Path:
+    """The first validation sequence of the run's built-in forest."""
+    root = forest.folder(intro.config.forest, data_root)
+    val = root / "val.txt"
+    if not val.is_file():
+        raise FileNotFoundError(f"no sequence given and {val} does not exist (run the training)")
+    return root / val.read_text().split()[0]
+
+
+def run(
+    cfg: OnlineConfig,
+    workdir: str | os.PathLike,
+    *,
+    sequence: str | os.PathLike | None = None,
+    data_root: str | os.PathLike = DATA_ROOT,
+    progress: bool = True,
+) -> dict:
+    """Scores ``sequence`` (a sequence folder; None: :func:`default_sequence`) with the
+    introspector of the run folder ``workdir``; returns ``scores.json``'s content."""
+    run_dir = Path(workdir)
+    intro = Introspector.load(run_dir, system=cfg.system or None, threshold=cfg.threshold)
+    seq_path = Path(sequence) if sequence else default_sequence(intro, data_root)
+    seq = open_sequence(seq_path)
+    print(describe(intro), flush=True)
+    n = len(seq) if not cfg.max_frames else min(len(seq), cfg.max_frames)
+    scores, alerts, times = [], [], []
+    for i in tqdm(range(n), desc=f"introspect {seq.name}", disable=not progress):
+        rgb = seq.rgb(i)
+        t0 = time.perf_counter()
+        scores.append(intro.update(rgb))
+        times.append(time.perf_counter() - t0)
+        if intro.alert:
+            alerts.append(i)
+    target = None
+    cache = run_dir / "cache" / "targets" / intro.system / f"{seq.name}.npz"
+    if cache.is_file():
+        with np.load(cache) as z:
+            target = z["failure"][:n]
+    out = {
+        "sequence": str(seq_path),
+        "system": intro.system,
+        "threshold": intro.threshold,
+        "scores": [float(s) for s in scores],
+        "alerts": alerts,
+        "ms_per_frame_warm": float(np.median(times[1:]) * 1e3) if n > 1 else None,
+    }
+    (run_dir / "scores.json").write_text(json.dumps(out, indent=1))
+    plot_scores(run_dir / "scores.png", np.asarray(scores), target, intro.threshold, seq.name)
+    return out
+
+
+def plot_scores(path, scores, target, threshold, name) -> None:
+    """The score per frame with the threshold (and the target failure, when known)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3))
+    ax.plot(scores, label="introspection score", color="tab:blue")
+    if target is not None:
+        ax.plot(target, label="target failure 1 - y", color="tab:red", alpha=0.6)
+    ax.axhline(threshold, color="0.3", ls="--", lw=1, label="alert threshold")
+    ax.set_xlabel("frame")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(name)
+    ax.legend(fontsize=8, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
