@@ -126,6 +126,8 @@ def resize_area(img, size: tuple[int, int]):
         return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
     parts = []
     for c in range(0, img.shape[-1], 4):
-        r = cv2.resize(np.ascontiguousarray(img[..., c : c + 4]), (w, h), interpolation=cv2.INTER_AREA)
+        r = cv2.resize(
+            np.ascontiguousarray(img[..., c : c + 4]), (w, h), interpolation=cv2.INTER_AREA
+        )
         parts.append(r if r.ndim == 3 else r[..., None])
     return np.concatenate(parts, axis=-1)

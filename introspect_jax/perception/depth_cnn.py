@@ -71,6 +71,7 @@ def init_state(
     params = jax.jit(model.init)(key, jnp.zeros(input_shape, jnp.float32))["params"]
     return TrainState.create(params, tx)
 
+
 @dataclasses.dataclass(frozen=True)
 class DepthCNNConfig(Config):
     """Settings of :class:`DepthCNNPerception` (CPU-sized default: ~40 s fit on 300 frames)."""

@@ -246,9 +246,7 @@ def _pool_task(task: dict) -> dict:
     return _fly_task(task)
 
 
-def run(
-    cfg: FlyConfig, workdir: str | os.PathLike, *, progress: bool = True
-) -> dict[str, Any]:
+def run(cfg: FlyConfig, workdir: str | os.PathLike, *, progress: bool = True) -> dict[str, Any]:
     """Flies (or resumes) every flight of ``cfg`` into ``workdir``; writes the summary and
     figures (module docstring) and returns the summary (``flights.json``'s content)."""
     t_start = time.perf_counter()
