@@ -77,9 +77,10 @@ def test_dropout_only_when_training():
     v = stack.init(jax.random.PRNGKey(0), x)
     e1, _ = stack.apply(v, x)
     e2, _ = stack.apply(v, x, train=False)
-    np.testing.assert_array_equal(e1, e2)
+    np.testing.assert_array_equal(e1, e2)  # the same code path twice: bit-identical
     t1, _ = stack.apply(v, x, train=True, rngs={"dropout": jax.random.PRNGKey(2)})
     t2, _ = stack.apply(v, x, train=True, rngs={"dropout": jax.random.PRNGKey(3)})
+    # Dropout zeroes about half the units: O(1) differences, far outside allclose's 1e-5.
     assert not np.allclose(t1, e1)
     assert not np.allclose(t1, t2)
     # Inverted dropout: about half the units zeroed, the rest scaled by 2.
@@ -93,6 +94,7 @@ def test_split_groups_equal_xla_groups():
     a = A.GroupedConv(6, 3, 1, 1, groups=2, impl="split")
     b = A.GroupedConv(6, 3, 1, 1, groups=2, impl="xla")
     v = a.init(jax.random.PRNGKey(1), x)
+    # 36-term float32 sums (|terms| summing to <~ 8) in another order: ~sqrt(36) eps * 8 ~ 6e-6.
     np.testing.assert_allclose(a.apply(v, x), b.apply(v, x), rtol=1e-5, atol=1e-5)
     # And a numpy loop for the grouped convolution itself.
     k = np.asarray(v["params"]["kernel"])
@@ -105,6 +107,7 @@ def test_split_groups_equal_xla_groups():
                 ref[..., i, j, 3 * g : 3 * g + 3] = np.einsum(
                     "nhwc,hwco->no", patch, k[..., 3 * g : 3 * g + 3]
                 )
+    # numpy's einsum sums the same 36 terms in its own float32 order: ~6e-6, as above.
     np.testing.assert_allclose(a.apply(v, x), ref, rtol=1e-4, atol=1e-4)
 
 
@@ -116,6 +119,7 @@ def test_lrn_matches_numpy_reference():
         s = np.sum(x[..., lo:hi] ** 2, axis=-1)
         ref[..., c] = x[..., c] / (1 + 1e-4 / 5 * s) ** 0.75
     out = A.local_response_norm(jnp.asarray(x))
+    # float32 relative error: a 5-term sum of squares, a pow and a divide: <~ 10 eps (1.2e-6).
     np.testing.assert_allclose(out, ref, rtol=1e-5)
     np.testing.assert_allclose(jax.jit(A.local_response_norm)(x), ref, rtol=1e-5)
 
@@ -135,6 +139,7 @@ def test_max_pool_modes_against_loops(n):
         return r
 
     for ceil in (True, False):
+        # max selects an input value, no rounding: exact.
         np.testing.assert_array_equal(A.max_pool(jnp.asarray(x), ceil_mode=ceil), ref(ceil))
 
 
@@ -145,7 +150,11 @@ def test_adaptive_avg_pool_against_loop():
         for j in range(6):
             a, b = (i * 8) // 6, -(-((i + 1) * 8) // 6)
             c, d = (j * 7) // 6, -(-((j + 1) * 7) // 6)
-            np.testing.assert_allclose(out[0, i, j], x[0, a:b, c:d].mean((0, 1)), rtol=1e-5)
+            # Means of <= 4 values |x| < 4 summed in another order: <~ 3 roundings of sums < 12,
+            # / 4: <= 5e-7 absolute, so an atol where the mean is ~0 (rtol alone could fail).
+            np.testing.assert_allclose(
+                out[0, i, j], x[0, a:b, c:d].mean((0, 1)), rtol=1e-5, atol=1e-6
+            )
 
 
 def test_multi_head_temporal_shares_trunk_names():
@@ -203,6 +212,8 @@ def test_stack_matches_pytorch_reference(layout):
             b = torch.from_numpy(np.array(params[name]["bias"]))
             h = torch.relu(h @ w + b)
     ours, _ = stack.apply({"params": params}, jnp.asarray(x))
+    # PyTorch (oneDNN) sums convs of up to 363 and fcs of up to 2304 terms in its own order:
+    # ~sqrt(n) eps ~ 6e-6 relative per layer, over 7 layers: a few 1e-5 of outputs ~1.
     np.testing.assert_allclose(np.asarray(ours), h.numpy(), rtol=2e-4, atol=2e-5)
 
 
@@ -222,11 +233,16 @@ def test_matmul_convolution_equals_xla(cin, cout, k, stride, pad, size, groups):
     v = a.init(jax.random.PRNGKey(1), x)
     ya, yb = a.apply(v, x), jax.jit(b.apply)(v, x)
     assert ya.shape == yb.shape
+    # Up to 11*11*4 = 484-term float32 sums (|terms| summing to ~14) in another order:
+    # ~sqrt(484) eps * 14 ~ 4e-5.
     np.testing.assert_allclose(ya, yb, rtol=1e-4, atol=1e-4)
     ga = jax.grad(lambda v, x: jnp.sum(a.apply(v, x) ** 2), argnums=(0, 1))(v, x)
     gb = jax.grad(lambda v, x: jnp.sum(b.apply(v, x) ** 2), argnums=(0, 1))(v, x)
+    # Kernel gradients: sums of <= 512 terms 2 y x with sum|terms| <= 1.1e3 (entries up to
+    # 300) in another order: <~ sqrt(512) eps * 1.1e3 ~ 3e-3. Input gradients: <= 968 terms
+    # 2 y k, sum|terms| <= 25: <~ 1e-4.
     np.testing.assert_allclose(
-        ga[0]["params"]["kernel"], gb[0]["params"]["kernel"], rtol=1e-3, atol=1e-3
+        ga[0]["params"]["kernel"], gb[0]["params"]["kernel"], rtol=1e-3, atol=3e-3
     )
     np.testing.assert_allclose(ga[1], gb[1], rtol=1e-3, atol=1e-3)
 
@@ -240,4 +256,6 @@ def test_bfloat16_stack_close_to_float32():
     for impl in ("split", "matmul"):
         out, _ = A.AlexNetStack(cfg.replace(dtype="bfloat16", conv_impl=impl)).apply(params, x)
         assert out.dtype == jnp.float32
+        # bfloat16 keeps 8 significant bits (rounding 2^-9 ~ 2e-3) of inputs, weights and
+        # activations through 7 layers: ~1% of the output scale; 5% allowed.
         np.testing.assert_allclose(out, ref, rtol=0.05, atol=0.05 * float(jnp.abs(ref).max()))

@@ -52,6 +52,8 @@ def test_actor_moves_as_its_class_says_relative_to_the_drifting_scene(name, axis
     inner = masks[2] & masks[3]
     outer = ~(masks[2] | masks[3])
     rel = np.median(flow[inner], axis=0) - np.median(flow[outer], axis=0)
+    # DIS flow on uint8 frames, not a rounding bound: the actor moves ~3 px along its axis and
+    # ~0.05 px across it; 1 px / 0.75 px thresholds leave room for other OpenCV builds of DIS.
     assert sign * rel[axis] > 1.0
     assert abs(rel[1 - axis]) < 0.75
     assert np.abs(np.median(flow[outer], axis=0)).max() <= cfg.camera_drift + 0.5
@@ -62,7 +64,9 @@ def test_written_clip_is_the_generated_one(dataset):
     clip = read_video(paths["ucf101_videos"] / "ZoomIn" / "v_ZoomIn_g01_c01.avi", as_uint8=True)
     ref = B.make_clip("ZoomIn", np.random.default_rng((CFG.seed, 0, 4, 1, 1)), CFG)
     assert clip.shape == ref.shape
-    assert np.abs(clip.astype(np.float32) - ref).mean() < 12.0  # XVID is lossy
+    # XVID is lossy: ~4.6 grey levels mean error on these small textured frames; 12 allows
+    # other encoder builds and still fails on a wrong or shifted clip (tens of levels).
+    assert np.abs(clip.astype(np.float32) - ref).mean() < 12.0
 
 
 def test_rewrite_is_a_no_op_and_other_config_is_refused(dataset):

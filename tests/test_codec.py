@@ -18,9 +18,10 @@ def smooth_flow(h=24, w=32, seed=0, scale=12.0):
 def test_quantise_round_trip_within_half_a_step():
     flow = np.random.default_rng(0).uniform(-25, 25, (20, 30, 2)).astype(np.float32)
     step = codec.quantisation_step(20.0)
-    assert step == pytest.approx(40 / 255)
+    assert step == pytest.approx(40 / 255)  # the same float64 formula: rel 1e-6 is ample
     back = codec.dequantise(codec.quantise(flow, 20.0), 20.0)
     clipped = np.clip(flow, -20, 20)
+    # Half a step, plus float32 rounding of the level (~255 eps) and of values <= 20 (~1e-6).
     assert np.abs(back - clipped).max() <= step / 2 + 1e-5
     assert codec.quantise(np.array([-20.0, 0.0, 20.0, 100.0]), 20.0).tolist() == [0, 128, 255, 255]
     with pytest.raises(ValueError, match="NaN"):
@@ -40,6 +41,7 @@ def test_image_round_trip(tmp_path, fmt, levels):
     back = codec.read_flow_images(tmp_path, 1, fmt=fmt)
     assert back.shape == flow.shape and back.dtype == np.float32
     err = np.abs(back - np.clip(flow, -20, 20))
+    # + 1e-5: float32 rounding of the levels and of values <= 20, as above.
     assert err.max() <= levels * codec.quantisation_step() + 1e-5
     if fmt == "jpg":
         assert err.mean() <= 0.5 * codec.quantisation_step()
@@ -61,6 +63,7 @@ def test_flo_round_trip_and_opencv_compatibility(tmp_path):
     flow = smooth_flow(seed=1)
     ours = tmp_path / "a.flo"
     codec.write_flo(ours, flow)
+    # .flo stores the float32 values themselves: bit-identical.
     np.testing.assert_array_equal(codec.read_flo(ours), flow)
     np.testing.assert_array_equal(cv2.readOpticalFlow(str(ours)), flow)
     theirs = tmp_path / "b.flo"
@@ -98,7 +101,11 @@ def test_cache_folder_marker(tmp_path):
     assert meta["num_flows"] == 3
     back = codec.read_video_flows(folder)
     assert back.shape == (3, 24, 32, 2)
-    assert np.abs(back - np.clip(np.stack(flows), -20, 20)).max() <= codec.quantisation_step()
+    # PNG is lossless: half a step, plus float32 rounding (see the round-trip test above).
+    assert (
+        np.abs(back - np.clip(np.stack(flows), -20, 20)).max()
+        <= codec.quantisation_step() / 2 + 1e-5
+    )
     # A half-written folder is emptied when it is begun again.
     codec.begin_video(folder)
     assert list(folder.iterdir()) == []

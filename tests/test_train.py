@@ -160,9 +160,7 @@ def test_nan_loss_stops_with_last_good_checkpoint_intact(tmp_path):
 
 def test_checkpoint_rejects_other_model_and_shapes(tmp_path):
     cfg = two_stack.preset("smoke")
-    two_stack.run(
-        cfg.replace(loop=cfg.loop.replace(total_steps=3)), tmp_path, progress=False
-    )
+    two_stack.run(cfg.replace(loop=cfg.loop.replace(total_steps=3)), tmp_path, progress=False)
     wider = cfg.replace(model=cfg.model.replace(spatial=StackConfig(width=0.25, fc_dim=64)))
     with pytest.raises(CheckpointMismatchError, match=r"config 'model' differs"):
         two_stack.run(wider, tmp_path, progress=False)
