@@ -1,6 +1,18 @@
-"""Test setup: two CPU devices, strict rank promotion, a small compilation cache off."""
+"""Test setup: two CPU devices, strict rank promotion, and one compilation cache for the run.
 
+The persistent compilation cache (``jax_compilation_cache_dir``) lives in a fresh temporary
+folder for each test session: the many tests that build the same jitted functions (the VO
+step, the renderer, the depth CNN's train step, the two-stack network at the smoke size) in
+new closures retrace them but load XLA's compiled code instead of compiling it again. It is
+the same executable, so results are bit for bit those of a fresh compilation; nothing is kept
+between sessions. Subprocesses started by tests do not inherit it (it is set through
+``jax.config``, not the environment).
+"""
+
+import atexit
 import os
+import shutil
+import tempfile
 
 # Two host devices so that sharded code paths run on a laptop; must be set before jax imports.
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
@@ -9,3 +21,9 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 import jax  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+_CACHE = tempfile.mkdtemp(prefix="introspect-jax-xla-cache-")
+atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

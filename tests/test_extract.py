@@ -56,6 +56,8 @@ def test_read_video_and_errors(tmp_path):
     assert 0.0 <= rgb.min() and rgb.max() <= 1.0
     src = moving_clip(5, seed=0).astype(np.float32) / 255
     err = np.abs(rgb - src).mean()  # MJPG is lossy (and subsamples colour)
+    # Codec loss, not rounding: 0.037 here (BGR order: 0.20); 0.06 leaves room for other
+    # MJPG encoder builds.
     assert err < 0.06 and err < np.abs(rgb[..., ::-1] - src).mean()  # RGB, not BGR
     grey = read_video(p, grey=True, as_uint8=True, max_frames=3)
     assert grey.shape == (3, H, W) and grey.dtype == np.uint8

@@ -64,11 +64,13 @@ class Blind:
 def test_clearance_and_time_to_contact_against_a_trunk():
     obs = sim.Obstacles(_forest([(3.0, 0.0)], radius=0.2))
     p = np.array([0.0, 0.0, 1.8])
+    # Exact geometry on float32 scene values (0.2 is 3e-9 off): ~1e-8.
     np.testing.assert_allclose(obs.clearances(p[None])[0, [0, 3]], [2.8, 1.8], atol=1e-6)
     v = np.array([1.5, 0.0, 0.0])
     # Contact when the 0.35 m sphere meets the trunk surface: at x = 3 - 0.2 - 0.35 = 2.45.
     assert obs.time_to_contact(p, v, radius=0.35, horizon_s=0.5) is None
     t, kind = obs.time_to_contact(p, v, radius=0.35, horizon_s=2.0, step_m=0.01)
+    # Discretisation, not rounding: contact is found to one step (0.01 m / 1.5 m/s = 6.7 ms).
     assert kind == "trunk" and abs(t - 2.45 / 1.5) < 0.01
     assert obs.time_to_contact(p, -v, radius=0.35, horizon_s=5.0) is None  # flying away
     assert obs.time_to_contact(p, np.zeros(3), radius=0.35, horizon_s=0.5) is None  # hovering
@@ -105,7 +107,7 @@ def test_intervention_is_counted_when_the_vehicle_is_driven_at_a_tree():
     assert rec.clearance.min() >= radius
     # Put back behind, clear of the tree, hovering; it flies on from there.
     k = first["frame"] + 1
-    np.testing.assert_allclose(rec.position[k], first["reset_to"], atol=1e-3)
+    np.testing.assert_allclose(rec.position[k], first["reset_to"], atol=1e-3)  # hovering there
     assert first["reset_to"][0] < first["position"][0] - CFG.reset_back_m + 1e-6
     assert rec.clearance[k] >= CFG.reset_clearance_m
     assert np.linalg.norm(rec.position[-1] - rec.position[k]) > 0.1
@@ -151,6 +153,8 @@ def test_maneuver_choice_is_the_planners_rule_and_keeps_to_the_allowed_ones():
     cfg = P.PlannerConfig()
     idx, path = choose_maneuver(depth, K, state, pcfg=cfg, allowed=P.EMERGENCY_NAMES)
     assert int(idx) == ref
+    # float32 paths: the start within ~1 ulp of 1.8 m; the end after <= 60 float32 steps,
+    # each rounding by <= ulp(3.3) / 2 = 1.2e-7: <= 7e-6.
     assert np.allclose(np.asarray(path)[0], [0.0, 0.0, 1.8], atol=1e-5)
     vertical = ("up", "down")
     idx, path = choose_maneuver(depth, K, state, pcfg=cfg, allowed=vertical)
@@ -185,12 +189,12 @@ def test_emergency_maneuver_starts_above_the_threshold_and_lasts_3_s():
     assert [(a["frame"], a["acted"]) for a in rec.alerts] == [(10, True)]
     assert rec.alerts[0]["maneuver"] == "up"  # an empty map: the first in the tie order
     # A pure translation: the yaw is held, the vehicle brakes and moves in the image plane.
-    np.testing.assert_allclose(rec.yaw[10 : 10 + em + 1], rec.yaw[10], atol=1e-6)
+    np.testing.assert_allclose(rec.yaw[10 : 10 + em + 1], rec.yaw[10], atol=1e-6)  # rounding
     v = np.diff(rec.position, axis=0) * fps
     late = v[10 + 2 * em // 3 : 10 + em - 1]  # after braking and the return to the line
     fwd = np.array([np.cos(rec.yaw[10]), np.sin(rec.yaw[10]), 0.0])
     assert np.abs(late @ fwd).max() < 0.1
-    assert abs(np.median(np.linalg.norm(late, axis=-1)) - 0.5) < 0.1
+    assert abs(np.median(np.linalg.norm(late, axis=-1)) - 0.5) < 0.1  # controller, not rounding
     assert late[:, 2].mean() > 0.4  # "up"
     assert rec.summary()["emergency_fraction"] == pytest.approx(em / n)
     # After a maneuver, alerts wait rearm_frames (the flow stack's length) before acting again.
@@ -236,6 +240,7 @@ def test_closed_loop_is_deterministic_for_a_seed():
         for _ in range(2)
     ]
     a, b = runs
+    # The same seed through the same compiled programs: bit-identical.
     np.testing.assert_array_equal(a.position, b.position)
     np.testing.assert_array_equal(a.score, b.score)
     np.testing.assert_array_equal(a.mode, b.mode)
@@ -260,12 +265,13 @@ def test_poisson_interval_matches_the_chi_square_form():
     for k in (0, 1, 3, 10, 40):
         lo, hi = intervals.poisson_interval(k, 0.95)
         ref_lo = 0.0 if k == 0 else chi2.ppf(0.025, 2 * k) / 2
+        # float64: 200 bisection steps on a float64 CDF (~1e-15 relative), against scipy.
         np.testing.assert_allclose([lo, hi], [ref_lo, chi2.ppf(0.975, 2 * k + 2) / 2], rtol=1e-6)
     d = intervals.distance_per_intervention(100.0, 4)
     assert d["estimate"] == 25.0 and d["lo"] < 25.0 < d["hi"]
     z = intervals.distance_per_intervention(100.0, 0)
     assert z["estimate"] is None and z["hi"] is None
-    np.testing.assert_allclose(z["lo"], 100.0 / 3.6889, rtol=1e-4)
+    np.testing.assert_allclose(z["lo"], 100.0 / 3.6889, rtol=1e-4)  # 3.6889: -ln 0.025, rounded
     lo, hi = intervals.bootstrap_interval([10.0, 30.0, 20.0], [1, 1, 0], resamples=500)
     assert lo is not None and lo <= 30.0 and (hi is None or hi >= 20.0)
 

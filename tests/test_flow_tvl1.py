@@ -60,6 +60,8 @@ def test_translation_subpixel():
     f0, f1, gt, inside = make_pair(lambda x, y: (3.3 + 0 * x, -2.6 + 0 * y))
     flow = np.asarray(tvl1_jit(f0, f1))
     assert flow.shape == (H, W, 2) and flow.dtype == np.float32
+    # Accuracy against the true flow, not rounding (~1e-4): EPE 0.049 here; the thresholds
+    # of these recovery tests are 1.7-6x the measured EPEs (0.049-0.09 px).
     assert epe(flow, gt, inside) < 0.1
     assert epe(flow, gt, np.ones_like(inside)) < 0.3  # out-of-view pixels filled by TV
 
@@ -96,6 +98,7 @@ def test_large_smooth_field_through_the_pyramid(mean):
 def test_rgb_and_uint8_inputs_match_grey():
     rng = np.random.default_rng(5)
     rgb = rng.random((6, 7, 3)).astype(np.float32)
+    # A float32 3-term weighted sum / a division, of values <= 1: a few ulp (~2e-7).
     np.testing.assert_allclose(np.asarray(to_grey(rgb)), rgb_to_grey(rgb), atol=1e-6)
     u8 = rng.integers(0, 256, (6, 7), dtype=np.uint8)
     np.testing.assert_allclose(np.asarray(to_grey(u8)), u8 / 255.0, atol=1e-6)
@@ -104,7 +107,11 @@ def test_rgb_and_uint8_inputs_match_grey():
     rgb = np.asarray(
         tvl1(np.repeat(f0[..., None], 3, -1), np.repeat(f1[..., None], 3, -1), config=SMALL)
     )
-    np.testing.assert_allclose(rgb, grey, atol=1e-4)
+    # The grey of a repeated channel is x * (sum of the weights) ~ x within ~2 ulp. TV-L1's
+    # thresholding step divides by |grad I|, so at near-flat pixels rounding is amplified:
+    # 1-ulp changes of both frames move these flows by up to 5e-5 (measured, 12 tries); a
+    # few ulp at the input and through the iterations: 5e-4 allowed, on flows of 1-3 px.
+    np.testing.assert_allclose(rgb, grey, atol=5e-4)
 
 
 def test_eager_jit_vmap_identical():
@@ -124,8 +131,10 @@ def test_eager_jit_vmap_identical():
     before = fn._cache_size()
     batched = tvl1_pairs(f0, f1, config=cfg, batch_size=2)
     assert fn._cache_size() - before <= 1
-    np.testing.assert_allclose(jitted, eager, atol=1e-4)
-    np.testing.assert_allclose(batched, eager, atol=1e-4)
+    # Eager, jit and vmap are different XLA programs (fusion, FMAs): a few ulp apart at each
+    # iteration, amplified as in test_rgb_and_uint8_inputs_match_grey (1 ulp: <= 5e-5).
+    np.testing.assert_allclose(jitted, eager, atol=5e-4)
+    np.testing.assert_allclose(batched, eager, atol=5e-4)
     assert np.asarray(tvl1_batch(f0[:1], f1[:1], config=cfg)).shape == (1, 48, 64, 2)
     assert np.abs(eager).max() > 0.5  # it actually moved
 
@@ -145,6 +154,7 @@ def test_finite_on_degenerate_frames(pair):
     flow = np.asarray(tvl1_jit(*frames, config=SMALL))
     assert np.all(np.isfinite(flow))
     if pair in ("constant", "saturated"):
+        # No gradient anywhere: every update is 0 (the flow stays 0 up to rounding).
         np.testing.assert_allclose(flow, 0.0, atol=1e-5)
 
 
@@ -194,6 +204,7 @@ def test_median3x3_matches_scipy():
     u[3:6, 4:9] = 0.5  # ties
     u = np.round(u * 8) / 8  # many ties
     ref = scipy.ndimage.median_filter(u, size=3, mode="nearest")
+    # A median selects one of the 9 values, no arithmetic: exact.
     np.testing.assert_array_equal(np.asarray(median3x3(u)), ref)
     np.testing.assert_array_equal(np.asarray(jax.jit(median3x3)(u)), ref)
     both = np.asarray(median3x3(np.stack([u, u[::-1]], -1)))  # (H, W, C): per channel
@@ -213,6 +224,8 @@ def test_divergence_is_minus_adjoint_of_forward_gradient():
     ux, uy = tvl1_mod._forward_gradient(u)
     lhs = float(jnp.sum(ux * px + uy * py))
     rhs = -float(jnp.sum(u * tvl1_mod._divergence(px, py)))
+    # float32 sums of ~200 terms with sum|terms| ~ 130: rounding walks of ~u sqrt(n) x the
+    # partial sums (~1e-5 at most; 5e-7 measured). An adjoint bug is O(1).
     assert abs(lhs - rhs) < 1e-4
 
 
@@ -224,13 +237,16 @@ def test_sample_clamped_matches_scipy_map_coordinates():
     ref = scipy.ndimage.map_coordinates(
         img.astype(np.float64), [np.clip(y, 0, 12), np.clip(x, 0, 16)], order=1, mode="nearest"
     )
+    # float32 bilinear (exact fractions, ~6 roundings of values < 1) vs float64: <= ~4e-7.
     np.testing.assert_allclose(np.asarray(sample_clamped(img, x, y)), ref, atol=1e-6)
     flow = rng.uniform(-2, 2, (13, 17, 2)).astype(np.float32)
     ys, xs = np.mgrid[0:13, 0:17].astype(np.float32)
     ref = cv2.remap(
         img, xs + flow[..., 0], ys + flow[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
     )
-    np.testing.assert_allclose(np.asarray(warp_image(img, flow)), ref, atol=2e-2)  # cv2: 5-bit
+    # OpenCV < 4.11 rounds the map to 1/32 px (5-bit weights): <= 1/64 px per axis times
+    # gradients <= 1 of this [0, 1) image on 2 axes: <= 1/32 (newer OpenCV: ~1e-7).
+    np.testing.assert_allclose(np.asarray(warp_image(img, flow)), ref, atol=1 / 32)
 
 
 def _numpy_warp_reference(i0, i1, u, cfg, iterations):
@@ -301,6 +317,9 @@ def test_one_warp_matches_numpy_transcription_of_ipol():
     got, _ = tvl1_mod._solve_warp(
         jnp.asarray(i0, jnp.float32), i1j, gx, gy, jnp.asarray(u0, jnp.float32), (zeros,) * 4, cfg
     )
+    # float32 vs float64 on intensities 0-255: rho rounds by ~5e-5. The thresholding step's
+    # gain 1/|grad| is capped by its +-lt|grad| range, so at near-flat pixels the flow may move
+    # by up to sqrt(2 lt 5e-5) ~ 2e-3 (lt = lambda theta); elsewhere ~1e-5.
     np.testing.assert_allclose(np.asarray(got), ref, atol=2e-3)
 
 
@@ -317,6 +336,8 @@ def test_compute_flow_methods_on_a_translating_clip(method, tol):
     assert flows.shape == (3, h, w, 2) and flows.dtype == np.float32
     # Content moves by (+2, +1) px per frame; the interior avoids out-of-view borders.
     err = np.linalg.norm(flows[:, 6:-6, 6:-6] - np.array([2.0, 1.0]), axis=-1).mean()
+    # Accuracy, not rounding: 0.010 / 0.019 / 0.004 px measured; the loose tols leave room
+    # for other OpenCV builds of DIS and Farneback, and a wrong or swapped flow errs by ~2 px.
     assert err < tol
 
 

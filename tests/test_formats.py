@@ -23,6 +23,7 @@ def test_quaternions_match_scipy():
     rng = np.random.default_rng(0)
     R = Rotation.random(50, random_state=1)
     q = R.as_quat()  # scipy: (x, y, z, w)
+    # float64 on unit quaternions, both ways (and through the non-trace branch): ~1e-15.
     np.testing.assert_allclose(F.quat_to_rot(q), R.as_matrix(), atol=1e-12)
     q2 = F.rot_to_quat(R.as_matrix())
     q_ref = q * np.where(q[:, 3:] < 0, -1, 1)
@@ -64,16 +65,21 @@ def test_our_format_round_trip(tmp_path):
     back = F.read_sequence(root)
     assert isinstance(back, Sequence)
     assert back.name == "seq_a" and len(back) == len(seq)
-    np.testing.assert_array_equal(back.K, seq.K)
+    np.testing.assert_array_equal(back.K, seq.K)  # JSON keeps float64 values exactly
     assert back.image_size == seq.image_size and back.fps == 20.0 and back.baseline == 0.12
+    # Text files: timestamps with 6 decimals (<= 5e-7 off), poses with 9 (translations
+    # <= 5e-10 off, quaternion components too: rotation entries <~ 4e-9).
     np.testing.assert_allclose(back.timestamps, seq.timestamps, atol=1e-6)
     np.testing.assert_allclose(back.poses, seq.poses, atol=1e-7)
     assert back.meta == seq.meta
     for i in range(len(seq)):
         np.testing.assert_array_equal(back.rgb(i), seq.rgb(i))  # 8-bit frames: exact
+        # The same 8-bit values through the float32 grey formula: a few ulp at most.
         np.testing.assert_allclose(back.grey(i), seq.grey(i), atol=1e-6)
         d, ref = back.depth(i), seq.depth(i)
         in_range = ref <= 65535 / 5000
+        # round(d * 5000) in float64: half a step (1e-4 m); read back as float32 q / 5000:
+        # + half an ulp of depths <= 13.1 m (4.8e-7).
         np.testing.assert_allclose(d[in_range], ref[in_range], atol=0.5 / 5000 + 1e-6)
         assert np.all(d[~in_range] == 0)  # beyond 13.1 m: not representable, stored invalid
         sref = seq.stereo_depth(i)
@@ -88,7 +94,7 @@ def test_our_format_round_trip(tmp_path):
     assert raw[10, 5] == round(float(seq.depths[1, 10, 5]) * 5000) or seq.depths[1, 10, 5] > 13.1
     # The TUM reader reads our format too (rgb.txt / depth.txt / groundtruth.txt).
     tum = F.TumSequence(root, K=seq.K)
-    np.testing.assert_allclose(tum.poses, seq.poses, atol=1e-7)
+    np.testing.assert_allclose(tum.poses, seq.poses, atol=1e-7)  # 9 decimals, as above
     np.testing.assert_array_equal(tum.rgb(2), seq.rgb(2))
 
 
@@ -98,13 +104,14 @@ def test_simulated_sequence_round_trip(tmp_path):
     seq = simulate_sequence(seed=5, num_frames=4, image_size=(96, 72))
     back = F.open_sequence(F.write_sequence(seq, tmp_path / "sim"))
     assert isinstance(back, F.OurSequence)
+    # 8-bit frames and integer surface classes: exact.
     np.testing.assert_array_equal(back.rgb(3), seq.rgb(3))
     np.testing.assert_array_equal(back.right(3), seq.right(3))
     np.testing.assert_array_equal(back.surface(3), seq.surface(3))
     assert back.meta["segments"] == seq.meta["segments"]
     assert back.meta["forest"] == seq.meta["forest"]
     calib = json.loads((tmp_path / "sim" / "calibration.json").read_text())
-    assert calib["depth_factor"] == 5000 and calib["baseline"] == pytest.approx(0.12)
+    assert calib["depth_factor"] == 5000 and calib["baseline"] == pytest.approx(0.12)  # JSON
 
 
 def test_our_format_errors_name_the_file(tmp_path):
@@ -222,7 +229,10 @@ def test_tum_reader(tmp_path):
     assert isinstance(seq, F.TumSequence) and isinstance(seq, Sequence)
     assert len(seq) == 6 and seq.image_size == (64, 48) and seq.baseline is None
     np.testing.assert_allclose(seq.K[0, 0], 517.3)  # freiburg1 intrinsics
+    # Median of differences of 6-decimal timestamps (each <= 5e-7 s + 1.2e-7 s float64 ulp
+    # at 1.3e9 s off) over 1/30 s: <= 4e-5 relative.
     assert seq.fps == pytest.approx(30.0, rel=1e-3)
+    # The reader divides the same integers by 255 / 5000 in float32: IEEE division, exact.
     np.testing.assert_array_equal(seq.rgb(2), imgs[2].astype(np.float32) / 255.0)
     np.testing.assert_allclose(seq.depth(2), depths[2].astype(np.float32) / 5000.0, rtol=1e-6)
     assert seq.stereo_depth(0) is None
@@ -231,8 +241,11 @@ def test_tum_reader(tmp_path):
 
     gt_t = np.round(gt_t, 4)  # as written in the file
     sl = Slerp(gt_t, Rotation.from_quat(np.round(rot.as_quat(), 4)))
+    # Both normalise the same 4-decimal quaternions and slerp in float64 (~1e-15); the reader
+    # interpolates at the file's 6-decimal colour timestamps, the references at rgb_t: <= 5e-7
+    # s + float64 ulps at 1.3e9 s (~3.6e-7 s) apart, times 0.55 rad/s and <= 1.12 m/s: < 1e-6.
     for i, t in enumerate(rgb_t):
-        np.testing.assert_allclose(seq.poses[i, :3, :3], sl([t]).as_matrix()[0], atol=2e-4)
+        np.testing.assert_allclose(seq.poses[i, :3, :3], sl([t]).as_matrix()[0], atol=1e-6)
         p_ref = [np.interp(t, gt_t, np.round(pos[:, k], 4)) for k in range(3)]
         np.testing.assert_allclose(seq.poses[i, :3, 3], p_ref, atol=1e-6)
     # a colour frame without depth within max_dt gets None
@@ -308,17 +321,21 @@ def test_kitti_reader(tmp_path):
     grey = F.open_sequence(tmp_path, sequence=3)
     assert isinstance(grey, F.KittiSequence) and isinstance(grey, Sequence)
     assert len(grey) == 4 and grey.image_size == (500, 120) and grey.name == "kitti_03"
+    # calib.txt holds 13 significant digits: these values parse back exactly.
     np.testing.assert_allclose(grey.K, np.array(P0).reshape(3, 4)[:, :3])
     assert grey.baseline == pytest.approx(387.5744 / 721.5377)  # 0.537 m
+    # Poses written with "%.6e": 7 significant digits, <= 5e-7 relative of entries <~ 10.
     np.testing.assert_allclose(grey.poses, T, atol=1e-5)
     img = grey.rgb(1)
     assert img.shape == (120, 500, 3) and np.all(img[..., 0] == img[..., 2])
-    np.testing.assert_allclose(grey.grey(1), tex[:, :500] / 255.0, atol=1e-6)
-    np.testing.assert_allclose(grey.timestamps[1], 0.1036)
+    np.testing.assert_allclose(grey.grey(1), tex[:, :500] / 255.0, atol=1e-6)  # float32 / 255
+    np.testing.assert_allclose(grey.timestamps[1], 0.1036)  # "1.036000e-01" parses exactly
     assert grey.depth(0) is None
     sd = grey.stereo_depth(0)
     valid = sd[:, 100:] > 0
     assert valid.mean() > 0.8
+    # Stereo matching, not rounding: the 20 px shift is exact (median exact here); 2% is
+    # 0.4 px of disparity, room for other OpenCV matcher builds.
     np.testing.assert_allclose(
         np.median(sd[:, 100:][valid]), 721.5377 * grey.baseline / 20.0, rtol=0.02
     )
@@ -326,12 +343,12 @@ def test_kitti_reader(tmp_path):
     b23 = (44.85728 + 337.2877) / 721.5377
     assert colour.baseline == pytest.approx(b23)
     t2 = np.linalg.solve(colour.K, np.array(P2).reshape(3, 4)[:, 3])
-    # camera 2 sits at -t2 in camera-0 coordinates
+    # camera 2 sits at -t2 in camera-0 coordinates (poses "%.6e" as above: <= 5e-6)
     np.testing.assert_allclose(
         colour.poses[:, :3, 3], T[:, :3, 3] + (T[:, :3, :3] @ -t2), atol=1e-5
     )
     rgb = colour.rgb(0)
-    np.testing.assert_allclose(rgb[..., 0], tex[:, :500] / 255.0, atol=1e-6)
+    np.testing.assert_allclose(rgb[..., 0], tex[:, :500] / 255.0, atol=1e-6)  # float32 / 255
 
 
 def test_kitti_reader_errors(tmp_path):

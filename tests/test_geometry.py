@@ -214,6 +214,7 @@ def test_bilinear_matches_remap_eager_jit_vmap():
         img, uv[None, :, 0], uv[None, :, 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
     )[0]
     inside = (uv[:, 0] >= 0) & (uv[:, 0] <= 39) & (uv[:, 1] >= 0) & (uv[:, 1] <= 29)
+    # The same float32 coordinates against the same bounds: exact.
     np.testing.assert_array_equal(np.asarray(valid), inside)
     # OpenCV < 4.11 rounds the float map to 1/32 px (5-bit weights): <= 1/64 px per axis, times
     # gradients <= 1 of this [0, 1) image on 2 axes: <= 1/32 (newer OpenCV: float32, ~1e-7).

@@ -25,6 +25,7 @@ def test_stack_indices_are_the_flows_ending_at_the_frame():
 def test_failure_bins_match_numpy_digitize():
     f = np.array([0.0, 0.049, 0.05, 0.1, 0.15, 0.7, 1.0])
     edges = (0.05, 0.15)
+    # Ties (x == edge) included: both compare the same values in one precision, so exact.
     np.testing.assert_array_equal(np.asarray(IM.failure_bins(f, edges)), np.digitize(f, edges))
     # Per-system edges: (N, S) failures with (S, K-1) edges.
     per = np.array([[0.05, 0.15], [0.3, 0.6]])
@@ -51,12 +52,14 @@ def test_prepare_inputs_against_numpy():
     flow = rng.integers(0, 256, (2, 5, 5, 4), dtype=np.uint8)
     x, f = IM.prepare_inputs(frame, flow, (0.5, 2.0), "caffe")
     ref = frame[..., ::-1].astype(np.float32) - np.array([104.0, 117.0, 123.0])
-    np.testing.assert_allclose(np.asarray(x), ref, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(x), ref, atol=1e-4)  # integers: exact
     g = codec.dequantise(flow) * np.array([0.5, 2.0, 0.5, 2.0])
     g = g - g.mean(axis=(1, 2), keepdims=True)
+    # float32 means of 25 values <= 40 (vs float64): <= 24 roundings of sums <= 1000, / 25:
+    # <= 3e-5.
     np.testing.assert_allclose(np.asarray(f), g, atol=1e-4)
     x, _ = IM.prepare_inputs(frame, flow, (1.0, 1.0), "unit")
-    np.testing.assert_allclose(np.asarray(x), frame / 255.0 - 0.5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(x), frame / 255.0 - 0.5, atol=1e-6)  # ~1 ulp
     with pytest.raises(ValueError, match="normalisation"):
         IM.prepare_inputs(frame, flow, (1.0, 1.0), "bgr")
 
@@ -84,10 +87,13 @@ def test_sequence_targets_against_a_direct_computation():
         lp = np.asarray(label_depth(depth, K, paths, cfg=CollisionConfig()))
         ls = np.asarray(label_depth(stereo[i], K, paths, cfg=CollisionConfig()))
         np.testing.assert_array_equal(t["labels"][i], lp)
+        # A fraction of 78 paths (float32 rounding of k / 78: ~3e-8).
         np.testing.assert_allclose(t["failure"][i], np.mean(lp != ls), atol=1e-6)
         both = (idep > 0) & (stereo[i] > 0)
         if both.sum() >= 10:
             ref = np.abs(idep[both] - 1.0 / stereo[i][both]).mean()
+            # float32 means of ~2000 positive terms in another order: a rounding walk of
+            # ~eps sqrt(n) / 3 ~ 1e-6 relative (the same for the confidence).
             np.testing.assert_allclose(t["error"][i], ref, rtol=1e-5)
             np.testing.assert_allclose(
                 t["confidence"][i], out.idepth_var[i][idep > 0].mean(), rtol=1e-5
@@ -321,6 +327,8 @@ def test_composed_eval_step_equals_its_parts(smoke_run):
     out = jax.device_get(step(params, batch))
     _, fc8 = forward(params["net"], batch, None, False)
     want_score = np.asarray(hinge.predict(params["regressors"]["vo"], fc8))
+    # The same network and score map in another program: features ~1e-6 apart, scores
+    # within the map's slope times that (<= 5e-6, see test_regressor).
     np.testing.assert_allclose(out["score"], want_score, atol=1e-5)
     for k in range(len(frames)):
         res = align(
@@ -330,6 +338,8 @@ def test_composed_eval_step_equals_its_parts(smoke_run):
             seq.K,
             idepth_var_ref=var_ref[k],
         )
+        # The composed jit and align alone end the float32 LM at its noise floor: poses
+        # ~3e-6 apart at most (test_vo_tracking; 1.5e-8 here).
         np.testing.assert_allclose(out["T_cur_ref"][k], np.asarray(res.T_cur_ref), atol=1e-4)
         valid = idep_ref[k] > 0
         cur = project_map(
@@ -346,6 +356,9 @@ def test_composed_eval_step_equals_its_parts(smoke_run):
             )
         )
         ls = np.asarray(label_depth(batch["stereo_depth"][k], seq.K, paths, cfg=cfg.data.collision))
+        # Poses that close move projected points by <~ 2e-4 px, so the same pixels are
+        # filled: the same labels (a fraction of 78 paths, ~3e-8 rounding) and per-pixel
+        # means of the same values (another reduction order: ~1e-6 relative).
         np.testing.assert_allclose(out["failure"][k], np.mean(lp != ls), atol=1e-6)
         err, _ = idepth_error(cur.idepth, batch["stereo_depth"][k])
         np.testing.assert_allclose(out["error"][k], np.asarray(err), rtol=1e-4)
@@ -375,7 +388,7 @@ def test_imagenet_and_temporal_weights_land_in_the_network(tmp_path):
     model = TwoStackAlexNet(cfg.model)
     init = make_init_fn(cfg, model, imagenet_weights=str(tmp_path / "w.npy"), temporal=flow)
     params = init(jax.random.PRNGKey(0))
-    for name in CONV_NAMES:
+    for name in CONV_NAMES:  # loaded weights are copied values: bit-identical
         np.testing.assert_array_equal(params["net"]["spatial"][name]["kernel"], rgb[name]["kernel"])
     np.testing.assert_array_equal(params["net"]["temporal"]["fc7"]["kernel"], flow["fc7"]["kernel"])
 

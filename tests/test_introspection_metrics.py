@@ -39,6 +39,8 @@ def test_oracle_matches_direct_computation_and_bounds_all_curves():
     rate, oracle = M.oracle_curve(e, num_points=101)  # r N = 2k: whole frames only
     s = np.sort(e)
     direct = [s[: n - 2 * k].mean() for k in range(100)] + [s[0]]  # r = 1: the last frame
+    # float64 means of <= 200 positive errors (no cancellation), summed in another order:
+    # <= 200 eps ~ 4e-14 relative; the same for the 1e-12 slacks and rtols in this file.
     np.testing.assert_allclose(oracle, direct, rtol=1e-12)
     np.testing.assert_array_equal(rate, np.linspace(0, 1, 101))
     for name, sc in _score_sets(e).items():
@@ -56,7 +58,7 @@ def test_constant_scores_give_the_chance_curve():
     rate_c, chance = M.chance_curve(e, num_points=57)
     np.testing.assert_array_equal(rate, rate_c)
     np.testing.assert_allclose(flat, np.full(57, e.mean()), rtol=1e-12)
-    np.testing.assert_allclose(chance, np.full(57, e.mean()), rtol=1e-15)
+    np.testing.assert_allclose(chance, np.full(57, e.mean()), rtol=1e-15)  # the same np.mean
 
 
 def test_random_scores_average_to_chance():
@@ -67,6 +69,7 @@ def test_random_scores_average_to_chance():
     kept = np.maximum((1 - np.linspace(0, 1, 21)) * 100, 1)
     # Standard error of the mean of `kept` frames drawn without replacement, over m draws.
     se = e.std() / np.sqrt(kept) * np.sqrt(np.maximum(1 - kept / 100, 1 / 100)) / np.sqrt(m)
+    # 5 standard errors (seeded: the same draws everywhere); 1e-12 for float64 rounding at r=0.
     assert np.all(np.abs(curves.mean(0) - e.mean()) < 5 * se + 1e-12)
     assert np.abs(curves.mean(0) - e.mean()).max() > 0  # it is an average, not the formula
 
@@ -156,14 +159,16 @@ def test_e_aurc_nonnegative_and_zero_for_oracle():
     e = _errors(seed=9)
     for name, sc in _score_sets(e).items():
         assert M.e_aurc(e, sc) >= -1e-12, name
-    assert M.e_aurc(e, e) == 0.0
+    assert M.e_aurc(e, e) == 0.0  # the AURC minus itself, computed the same way: exactly 0
     assert M.e_aurc(e, -e) > 0
     # For 0-1 losses the optimal AURC approaches r + (1 - r) ln(1 - r) (Geifman et al. 2019).
     rng = np.random.default_rng(10)
     f = (rng.random(20000) < 0.3).astype(float)
     r = f.mean()
+    # The formula is the n -> infinity limit: O(1/n) off at n = 20000 (7e-6 here).
     assert M.aurc(f, f) == pytest.approx(r + (1 - r) * np.log(1 - r), abs=2e-3)
-    # Random scores: AURC about the error rate, E-AURC about r - optimal.
+    # Random scores: AURC about the error rate, E-AURC about r - optimal. A statistical bound:
+    # the early risks (few frames) scatter by ~sqrt(r (1 - r) / i); 6e-4 off here (seeded).
     assert M.aurc(f, rng.random(20000)) == pytest.approx(r, abs=0.02)
 
 
@@ -183,6 +188,7 @@ def test_auroc_matches_sklearn(kind):
     else:
         s = np.ones(n)
     ours = M.auroc(fail, s)
+    # Both: float64 ratios of pair counts (~1e5 pairs), exact up to ~1e-16 rounding.
     assert ours == pytest.approx(roc_auc_score(fail, s), abs=1e-12)
     if kind == "constant":
         assert ours == 0.5
@@ -224,6 +230,8 @@ def test_confidence_baseline_against_loop_jit_vmap():
     ref = _baseline_loop(var, default_valid)
     assert np.isinf(ref[4])
     eager = np.asarray(M.confidence_baseline(var))
+    # float32 means of <= 42 positive values (no cancellation) against float64 loops: the sum
+    # rounds by <= 42 eps/2 ~ 2.5e-6 relative, whatever the order (jit, vmap).
     np.testing.assert_allclose(eager, ref, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(jax.jit(M.confidence_baseline)(var)), ref, rtol=1e-5)
     per_frame = jax.vmap(M.confidence_baseline)(jnp.asarray(var))
@@ -249,6 +257,8 @@ def test_evaluate_scores_summary():
     json.dumps(out, allow_nan=False)  # strictly JSON-serialisable
     assert out["num_frames"] == 200 and out["num_failures"] == 100  # median threshold
     o = out["scores"]["oracle"]
+    # float64 areas of the same curves (approx's rel 1e-6 against ~1e-15 rounding); the exact
+    # values are exact by construction (x - x, a perfect or all-tied ranking).
     assert o["normalised_gain"] == pytest.approx(1.0) and o["e_aurc"] == 0.0 and o["auroc"] == 1.0
     assert o["area"] == pytest.approx(out["oracle_area"])
     c = out["scores"]["constant"]
@@ -289,4 +299,4 @@ def test_validation_and_nan_policy():
     )
     omitted = M.evaluate_scores(bad, {"a": s_bad, "b": s}, nan_policy="omit")
     direct = M.evaluate_scores(e[keep], {"a": s[keep], "b": s[keep]})
-    assert omitted == direct
+    assert omitted == direct  # the same computation on the same frames: equal exactly

@@ -278,6 +278,11 @@ def test_two_processes_train_checkpoint_and_resume_as_one_process(tmp_path):
         for k, v in jax.tree_util.tree_leaves_with_path(worker.train(str(tmp_path / "one"), 6))
     }
     assert sorted(b0.files) == sorted(ref) and int(b0[".step"]) == 6
+    # Two processes of one device vs one process of two: the same SPMD program on the same
+    # halves, and a 2-way all-reduce (a + b == b + a): equal up to a few eps of each step's
+    # gradient. Adam's update m / sqrt(v) is scale-invariant, so relative rounding of g stays
+    # relative in the step (lr x ~1e-6 per step, ~3e-7 after 6); it would only blow up for a
+    # gradient within rounding of 0 but not 0 (dead ReLUs give exact zeros on both sides).
     for k in ref:
         np.testing.assert_array_equal(b0[k], b1[k], err_msg=k)  # replicated: the same everywhere
         np.testing.assert_allclose(b0[k], ref[k], rtol=1e-5, atol=1e-6, err_msg=k)
@@ -286,12 +291,12 @@ def test_two_processes_train_checkpoint_and_resume_as_one_process(tmp_path):
     assert steps == [1, 2, 3, 4, 5, 6]
     ref_loss = [json.loads(x)["loss"] for x in (tmp_path / "one" / "metrics.jsonl").open()]
     loss = [json.loads(x)["loss"] for x in (run / "metrics.jsonl").open()]
-    np.testing.assert_allclose(loss, ref_loss, rtol=1e-5)
+    np.testing.assert_allclose(loss, ref_loss, rtol=1e-5)  # means of 8 squares: ~1e-6, as above
     # The run moves to another process count: this one process (2 devices) resumes it at 6.
     resumed = worker.train(str(run), 7)
     longer = worker.train(str(tmp_path / "one"), 7)
     for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(longer), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)  # one more step: as above
 
 
 def _files(root: Path) -> dict[str, bytes]:
@@ -315,4 +320,6 @@ def test_two_processes_extract_the_store_one_process_extracts(tmp_path):
         assert r["failed"] == ["short_one"]
     want, got = _files(one), _files(two)
     assert sorted(got) == sorted(want)
+    # Byte for byte: each video is extracted by the same program on the same frames, and the
+    # files are quantised JPEGs of identical flows (a rounding difference would show here).
     assert [k for k in want if got[k] != want[k]] == []  # byte for byte

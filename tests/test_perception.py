@@ -86,9 +86,14 @@ def test_patch_features_match_a_numpy_loop_eager_jit_vmap():
     ref = _np_patch_features(imgs[0], **kw)
     eager = np.asarray(pr.patch_features(jnp.asarray(imgs[0]), **kw))
     assert eager.shape == (6, 8, 2 * (14 + 4) + 1) and eager.dtype == np.float32
+    # float32 window means (<= 25 values < 1: a few ulp), gradients and histograms; the std
+    # feature sqrt(E g^2 - (E g)^2) cancels, amplifying rounding by E g^2 / (2 var) (~10 for
+    # these windows, whose variances stay far from 0): a few 1e-6 against float64.
     np.testing.assert_allclose(eager, ref, atol=2e-5, rtol=1e-4)
+    # jit is another program (fusion, FMAs): the same few ulp, amplified the same way (4e-7
+    # measured): 1e-5.
     jitted = jax.jit(lambda x: pr.patch_features(x, **kw))(jnp.asarray(imgs[0]))
-    np.testing.assert_allclose(np.asarray(jitted), eager, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(jitted), eager, atol=1e-5)
     batched = jax.vmap(lambda x: pr.patch_features(x, **kw))(jnp.asarray(imgs))
     np.testing.assert_allclose(np.asarray(batched[1]), _np_patch_features(imgs[1], **kw), atol=2e-5)
 
@@ -102,6 +107,7 @@ def test_random_fourier_features_approximate_the_rbf_kernel():
     d2 = ((x[:, None, :].astype(np.float64) - x[None, :, :]) ** 2).sum(-1)
     exact = np.exp(-d2 / (2 * ell**2))
     err = np.abs(z @ z.T - exact)
+    # Monte Carlo, not rounding: 40000 features give a kernel error of std ~sqrt(1/D) ~ 5e-3.
     assert err.max() < 0.03 and err.mean() < 0.008
     # A wrong lengthscale is visibly wrong: the test can fail.
     assert np.abs(z @ z.T - np.exp(-d2 / (2 * (2 * ell) ** 2))).max() > 0.2
@@ -122,11 +128,16 @@ def test_normal_equations_and_ridge_match_sklearn_and_lstsq():
     )
     phi = np.asarray(pr.design(jnp.asarray(x), omega, phase, True), np.float64)
     assert phi.shape == (n, d + f + 1) and gram.shape == (2, d + f + 1, d + f + 1)
+    # float32 sums of 301 weighted products in chunks of 64. An entry's sum|terms| is <=
+    # sqrt(G_ii G_jj) <= ~130 (Cauchy-Schwarz): ~sqrt(n) eps x 130 ~ 1e-4 at most where the
+    # entry itself is small (7e-6 measured); rtol covers the large ones.
     np.testing.assert_allclose(gram[0], phi.T @ (w[:, :1] * phi), rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(rhs[0], phi.T @ (w[:, 0] * y), rtol=1e-4, atol=1e-4)
     alpha = 0.3
     beta = np.asarray(pr.ridge_solve(gram[0], rhs[0], alpha))
     ref = Ridge(alpha=alpha, fit_intercept=False).fit(phi, y, sample_weight=w[:, 0]).coef_
+    # float32 normal equations solved with ridge 0.3 (condition <~ 1e3): the Gram's ~1e-6
+    # relative rounding times the condition, ~1e-3 at most (1e-5 measured; also below).
     np.testing.assert_allclose(beta, ref, rtol=2e-3, atol=2e-3)
     # The same ridge as an augmented least-squares problem.
     sw = np.sqrt(w[:, 1])[:, None]
@@ -171,6 +182,7 @@ def test_regressor_variance_tracks_a_known_noise_level():
     xt = np.stack([np.linspace(-0.9, 0.9, 7), np.zeros(7)], 1).astype(np.float32)
     mean, var = pr.predict_cells(params, jnp.asarray(xt), include_linear=True)
     true_var = (0.02 + 0.1 * (xt[:, 0] + 1) / 2) ** 2
+    # A statistical fit (noise sigma <= 0.12 over 6000 samples), not rounding: 8e-3 off here.
     np.testing.assert_allclose(np.asarray(mean), 0.5, atol=0.03)
     # Calibrated within a factor of 1.5 everywhere (the -1.27 log-chi^2 offset matters).
     ratio = np.asarray(var) / true_var
@@ -190,6 +202,7 @@ def test_downsample_idepth_matches_block_means():
             ok = (blk >= 0.3) & (blk <= 50)
             assert valid[i, j] == (ok.mean() >= 0.5)
             want = (1 / blk[ok]).mean() if valid[i, j] else 0.0
+            # Means of <= 4 positive reciprocals in float32, summed in another order: ~3e-7.
             assert idepth[i, j] == pytest.approx(want, rel=1e-5)
 
 
@@ -207,6 +220,8 @@ def test_nll_matches_the_numpy_formula(likelihood):
         nll = np.log(2 * b) + np.abs(mean - target) / b
     fn = dcnn.LIKELIHOODS[likelihood]
     args = [jnp.asarray(a, jnp.float32) for a in (mean, log_var, target)] + [jnp.asarray(mask)]
+    # float32 inputs (log_var rounded by <= 4.8e-7, so var by that relative) and a mean of ~73
+    # terms that hardly cancel (sum |nll| <= 1.5 |sum nll|): ~1e-6 relative (1e-7 measured).
     assert float(fn(*args)) == pytest.approx(nll[mask].mean(), rel=1e-5)
     assert float(jax.jit(fn, static_argnames="beta")(*args, beta=0.5)) == pytest.approx(
         (nll * np.sqrt(var))[mask].sum() / mask.sum(), rel=1e-5
@@ -214,6 +229,7 @@ def test_nll_matches_the_numpy_formula(likelihood):
     # The beta weight is a constant: d loss / d mean is the plain NLL's gradient times var^beta.
     g = jax.grad(lambda m: fn(m, *args[1:], beta=0.5))(args[0])
     g0 = jax.grad(lambda m: fn(m, *args[1:]))(args[0])
+    # Elementwise: sqrt(var) from float32 log_var (~5e-7 relative) and a few roundings.
     np.testing.assert_allclose(np.asarray(g), np.asarray(g0) * np.sqrt(var), rtol=1e-4)
 
 
@@ -226,7 +242,8 @@ def test_depth_net_shapes_and_stable_parameter_names():
     assert inter["enc2"].shape == (2, 8, 10, 8)
     names = set(variables["params"])
     assert {"stem_conv1", "stem_conv2", "enc1_conv1", "enc2_conv2", "dec0_conv", "head"} <= names
-    # The untrained head predicts init_idepth and init_log_var.
+    # The untrained head predicts init_idepth and init_log_var, up to what its random init
+    # adds (not rounding: ~2% of the mean and 0.025 in log_var here).
     np.testing.assert_allclose(np.asarray(mean), 0.2, rtol=0.1)
     np.testing.assert_allclose(np.asarray(log_var), -6.0, atol=0.2)
     with pytest.raises(ValueError, match="RGB"):
@@ -362,6 +379,7 @@ def test_save_load_round_trip_and_mismatch_errors(forests, fitted, tmp_path):
         assert json.loads((path / "config.json").read_text())["name"] == name
         again = make_perception(name, config=est.config).load(path)
         a, b = est.run(test, progress=False), again.run(test, progress=False)
+        # msgpack keeps the float32 parameters bit for bit; the same programs run: exact.
         np.testing.assert_array_equal(a.idepth, b.idepth)
         np.testing.assert_array_equal(a.idepth_var, b.idepth_var)
         c = load_perception(path).run(test, progress=False)
@@ -429,6 +447,7 @@ def test_vo_perception_matches_run_vo(forests):
     ref = run_vo(seq, config=cfg)
     out = VOPerception(cfg).run(seq, progress=False)
     assert out.idepth.shape == (6, 120, 160) and out.idepth.dtype == np.float32
+    # VOPerception calls run_vo with the same config on the same frames: exact.
     np.testing.assert_array_equal(out.idepth, ref.idepth)
     np.testing.assert_array_equal(out.idepth_var, np.where(ref.idepth > 0, ref.idepth_var, 0))
     assert (out.idepth > 0).mean() > 0.05 and out.seconds_per_frame > 0

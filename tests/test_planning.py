@@ -20,11 +20,14 @@ def test_library_is_78_distinct_with_straight_first():
     cands, controls = P.candidate_paths()
     assert cands.shape == (2401, 26, 3) and paths.shape == (78, 26, 3)
     assert len(set(idx.tolist())) == 78
+    # The straight path's controls are the grid's exact 0, so its x, y stay exactly 0.
     np.testing.assert_array_equal(controls[idx[0]], 0.0)
     np.testing.assert_allclose(paths[0][:, :2], 0.0, atol=1e-12)
     # Every path has arc length 5 m and starts at the origin heading +z.
     seg = np.linalg.norm(np.diff(cands, axis=1), axis=-1).sum(-1)
+    # float64 sums of 25 straight 0.2 m steps: ~1e-15.
     np.testing.assert_allclose(seg, 5.0, rtol=1e-9)
+    # Geometry, not rounding: the first step already turns, by <= 0.040 in x (largest control).
     np.testing.assert_allclose(cands[:, 1] / 0.2, [[0, 0, 1]] * 2401, atol=0.05)
     # Deterministic and cached.
     assert P.trajectory_library()[0] is paths
@@ -46,6 +49,8 @@ def test_max_dispersion_matches_brute_force():
                 np.mean([np.linalg.norm(cands[i][k] - cands[j][k]) for k in range(11)])
                 for j in chosen
             )
+            # Differences ~1e-16 (another summation order) count as ties, which go to the
+            # lowest index as np.argmax's; mirror-image candidates tie bit for bit.
             if d > best_d + 1e-12:
                 best, best_d = i, d
         chosen.append(best)
@@ -61,6 +66,8 @@ def test_wall_blocks_exactly_the_trajectories_that_reach_it():
     got = np.asarray(P.label_depth(depth, K, paths, cfg=cfg))
     reach = z0 - paths[..., 2].max(-1)  # distance from each path to the plane z = z0
     r = cfg.vehicle_radius + cfg.margin
+    # Paths within 3 cm of the radius may go either way (2x2 blocks of pixels, not rounding);
+    # here the nearest is 0.10 m off it.
     sure = np.abs(reach - r) > 0.03
     np.testing.assert_array_equal(got[sure], (reach < r)[sure])
     assert got.any() and (~got).any()
@@ -93,6 +100,8 @@ def test_pole_blocks_paths_passing_near_it_against_numpy_reference():
     pts = np.stack([(uu - K[0, 2]) / K[0, 0] * depth, (vv - K[1, 2]) / K[1, 1] * depth, depth], -1)
     pts = pts[depth > 0]
     d = np.linalg.norm(paths[:, :, None, :] - pts[None, None], axis=-1).min(axis=(1, 2))
+    # float32 distances are ~3e-7 m from these float64 ones, and every path's distance is
+    # >= 0.043 m from the threshold: the labels agree exactly (also under jit and vmap).
     np.testing.assert_array_equal(got, d < cfg.vehicle_radius + cfg.margin)
     assert got[0]  # the straight path passes 0.5 m from the pole's surface: too close
     # jit, vmap and the point-cloud entry agree.
@@ -120,12 +129,12 @@ def test_best_trajectory_avoids_obstacle_and_follows_goal():
 def test_targets():
     a = np.array([[True, False, True, True], [False, False, False, False]])
     b = np.array([[True, True, True, False], [False, False, False, False]])
-    np.testing.assert_allclose(targets.trajectory_agreement(a, b), [0.5, 1.0])
+    np.testing.assert_allclose(targets.trajectory_agreement(a, b), [0.5, 1.0])  # exact fractions
     est = np.array([[0.5, 0.0], [0.25, 0.1]], np.float32)
     ds = np.array([[2.0, 4.0], [2.0, 0.0]], np.float32)
     err, n = targets.idepth_error(est, ds)
     assert int(n) == 2
-    np.testing.assert_allclose(float(err), (0.0 + 0.25) / 2)
+    np.testing.assert_allclose(float(err), (0.0 + 0.25) / 2)  # binary fractions: exact
     err, n = targets.idepth_error(np.zeros((2, 2)), ds)
     assert np.isnan(float(err)) and int(n) == 0
     np.testing.assert_array_equal(targets.failure(np.array([0.2, 0.7]), 0.5), [0, 1])
@@ -153,7 +162,7 @@ def test_controller_tracks_a_curved_trajectory():
     # The camera model is the world's (same T_w_c convention).
     from introspect_jax.world.flight import camera_pose
 
-    np.testing.assert_allclose(
+    np.testing.assert_allclose(  # float32 cos/sin of 0.7 vs float64: ~1e-7
         np.asarray(camera_rotation(jnp.float32(0.7))),
         camera_pose(np.zeros(3), 0.7)[:3, :3],
         atol=1e-6,
@@ -162,6 +171,7 @@ def test_controller_tracks_a_curved_trajectory():
 
 def test_emergency_maneuvers():
     paths = P.emergency_paths()
+    # float64 construction: z is exactly 0; end points 1.5 m away up to ~1e-16.
     assert paths.shape[0] == 8 and np.allclose(paths[..., 2], 0.0)  # in the image plane
     np.testing.assert_allclose(np.linalg.norm(paths[:, -1], axis=-1), 1.5)  # 0.5 m/s * 3 s
     none = np.zeros((1, 3), np.float32)
@@ -189,6 +199,7 @@ def test_altitude_hold_adds_to_the_planner_and_is_the_planner_without_it():
         P.plan(depth, K, high, lib, 1.8),  # w_hold = 0 by default
         P.plan(depth, K, high, lib, None, cfg=P.PlannerConfig(w_hold=0.5)),
     ):
+        # Without a hold term plan() skips it (Python branch): the same program, exact.
         np.testing.assert_array_equal(np.asarray(ref["cost"]), np.asarray(same["cost"]))
     held = P.plan(depth, K, high, lib, 1.8, cfg=P.PlannerConfig(w_hold=0.5))
     assert float(ref["path_w"][-1, 2]) > 2.6  # without the hold it climbs over the obstacle
@@ -226,7 +237,7 @@ def test_closed_loop_forest_flight_100m_without_collision():
     assert not log.collided, (log.clearance.min(), len(log.position))
     assert log.distance >= 100.0
     speed = np.linalg.norm(np.diff(log.position, axis=0), axis=-1) * 20.0
-    assert abs(np.median(speed) - 1.5) < 0.1
+    assert abs(np.median(speed) - 1.5) < 0.1  # the controller's speed tracking, not rounding
 
 
 def test_labels_from_exact_and_stereo_depth_agree_on_clean_frames_not_on_corrupted():

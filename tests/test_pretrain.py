@@ -66,6 +66,8 @@ def test_sampler_matches_the_float_pipeline_and_is_deterministic(store):
         ref, label, flip = _reference_example(videos, flows, sampler, index)
         flips.add(flip)
         got = codec.dequantise(ex["flow"])
+        # A flip in levels is 255 - q; dequantised, (255 - q) s - 20 and -(q s - 20) each round
+        # twice in float32 (<= ulp(40) / 2 + ulp(20) / 2 = 2.9e-6): <= 5.7e-6 apart.
         np.testing.assert_allclose(got, ref, atol=1e-5)
         assert int(ex["label"]) == label
         np.testing.assert_array_equal(sampler(index)["flow"], ex["flow"])
@@ -76,6 +78,7 @@ def test_sampler_matches_the_float_pipeline_and_is_deterministic(store):
 def test_flip_in_the_quantised_domain_is_exact():
     q = np.random.default_rng(1).integers(0, 256, (5, 6, 4), dtype=np.uint8)
     f = np.asarray(codec.dequantise(q))
+    # As above: two float32 roundings of values <= 40 on each side, <= 5.7e-6.
     np.testing.assert_allclose(
         codec.dequantise(codec.flip_quantised(q)),
         f[:, ::-1] * np.array([-1.0, 1.0, -1.0, 1.0]),
@@ -112,7 +115,7 @@ def test_loader_resumes_at_a_step_and_workers_give_the_same_batches(store):
     assert len(full) == 4
     later = list(action_clips.train_batches(sampler, start_step=2, total_steps=4, workers=0))
     for a, b in zip(full[2:], later, strict=True):
-        np.testing.assert_array_equal(a["flow"], b["flow"])
+        np.testing.assert_array_equal(a["flow"], b["flow"])  # uint8, the same draws: exact
     spawned = list(action_clips.train_batches(sampler, start_step=0, total_steps=4, workers=1))
     for a, b in zip(full, spawned, strict=True):
         np.testing.assert_array_equal(a["flow"], b["flow"])
@@ -129,6 +132,7 @@ def test_eval_reader_25_evenly_spaced_stacks(store):
     assert item["flow"].shape == (25, 20, 24, 2 * L)
     s = int(starts[7])
     ref = np.concatenate([flows[0][s - 1 + t] for t in range(L)], axis=-1)
+    # The same levels through the same dequantise: exact (atol as above).
     np.testing.assert_allclose(codec.dequantise(item["flow"][7]), ref, atol=1e-5)
     assert reader(1)["flow"].shape[0] == 25  # 2 flows < L: repeats, still 25 stacks
 
@@ -147,6 +151,8 @@ def test_multitask_loss_uses_each_examples_own_head():
     for i in range(6):
         z = logits["ab"[heads[i]]][i]
         ref = np.log(np.exp(z).sum()) - z[labels[i]]
+        # float32 log-sum-exp of logits ~1 minus a logit: a few ulp of ~3 absolute, on
+        # losses >= 0.65 here: <~ 1e-6 relative.
         np.testing.assert_allclose(float(ce[i]), ref, rtol=1e-5)
         assert float(correct[i]) == float(np.argmax(z) == labels[i])
 
@@ -168,6 +174,8 @@ def test_video_score_fn_is_the_ten_crop_average():
         x = np.stack(crops)
         x = x - x.mean(axis=(1, 2), keepdims=True)
         logits, _ = model.apply({"params": params}, jnp.asarray(x, jnp.float32))
+        # The score fn's own program (other batch shapes, float32 crop means of 4489 values
+        # <= 20 instead of float64): logits ~1e-5 apart, softmax sums of 10 up to 10.
         for name in ("a", "b"):
             ref = np.asarray(jax.nn.softmax(logits[name], -1)).sum(0)
             np.testing.assert_allclose(np.asarray(got[name][k]), ref, rtol=2e-4, atol=1e-5)

@@ -66,8 +66,12 @@ def test_fit_matches_sklearn_objective(case, C, intercept_scaling):
     gap = (f - f_sk) / f_sk
     GAPS[(case, C, intercept_scaling)] = gap
     print(f"{case} C={C} s={intercept_scaling}: ours {f:.6f} sklearn {f_sk:.6f} gap {gap:+.2e}")
+    # The fit minimises a Huber-smoothed hinge (final smoothing mu = 1e-4 (std y + eps)): its
+    # exact objective may sit up to C N mu / 2 (<= 2e-3 relative here) above the optimum, plus
+    # the solvers' stopping; measured <= 6e-5 (printed with -s). The same 1% in the fits below.
     assert abs(gap) < 0.01
-    # The module's objective is the same formula.
+    # The module's objective is the same formula, in float32: 300 nonnegative terms, residuals
+    # ~1e-6 off each: ~sqrt(N) eps ~ 1e-6 relative (<= 3e-7 measured).
     assert float(
         R.svr_objective(p, x, y, C=C, epsilon=eps, intercept_scaling=intercept_scaling)
     ) == (pytest.approx(f, rel=1e-5))
@@ -91,7 +95,8 @@ def test_fit_standardized_matches_sklearn_after_scaling():
     print(f"standardised: ours {f:.6f} sklearn {f_sk:.6f} gap {(f - f_sk) / f_sk:+.2e}")
     assert abs(f - f_sk) / f_sk < 0.01
     assert float(model.objective) == pytest.approx(f, rel=1e-4)
-    # Predictions on raw features use the stored standardisation.
+    # Predictions on raw features use the stored standardisation: float32 (x - mean) / scale
+    # with |mean| <~ 150 and scale >= 0.1 puts ~2e-5 in a feature, ~1e-4 over 20 features.
     np.testing.assert_allclose(
         np.asarray(R.predict_raw(model, x)),
         xs @ np.asarray(model.params["w"]) + float(model.params["b"]),
@@ -177,6 +182,8 @@ def test_gradients_match_finite_differences(which, intercept_scaling):
             lambda b_: float(fn({"w": params["w"], "b": jnp.asarray(b_)}, x)), np.array(b)
         )
         fd_x = _fd_grad(lambda x_: float(fn(params, jnp.asarray(x_))), x)
+        # float64, away from kinks, pieces at most quadratic (central differences exact): only
+        # round-off, eps |f| / h ~ 3e-9 for |f| <~ 30 and h = 1e-6.
         np.testing.assert_allclose(np.asarray(gp["w"]), fd_w, rtol=1e-6, atol=1e-8)
         np.testing.assert_allclose(float(gp["b"]), fd_b, rtol=1e-6, atol=1e-8)
         np.testing.assert_allclose(np.asarray(gx), fd_x, rtol=1e-6, atol=1e-8)
@@ -205,6 +212,8 @@ def test_smoothed_loss_bounds():
     r = jnp.linspace(-3.0, 3.0, 601)
     exact = R.epsilon_insensitive(r, epsilon=0.5)
     smooth = R.epsilon_insensitive(r, epsilon=0.5, smoothing=0.2)
+    # Slack for float32 rounding of values <= 2.5 (ulp 2.4e-7): the bounds are equalities
+    # where |r| <= epsilon (both 0) and beyond the smoothing band (exact - smooth = 0.2 / 2).
     assert np.all(np.asarray(smooth) <= np.asarray(exact) + 1e-7)
     assert np.all(np.asarray(exact - smooth) <= 0.1 + 1e-6)
 
@@ -220,17 +229,21 @@ def test_loss_jit_and_vmap_over_targets():
     p = {"w": jnp.asarray(rng.normal(size=6), jnp.float32), "b": jnp.float32(0.2)}
     f = lambda y: R.hinge_loss(p, x, y, C=1.0, epsilon=0.1)
     eager = np.array([float(f(y)) for y in ys])
-    np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(f))(ys)), eager, rtol=1e-6)
-    np.testing.assert_allclose(float(jax.jit(f)(ys[0])), eager[0], rtol=1e-6)
+    # Other programs (vmap, jit) may sum the 50 nonnegative terms in another order: <= 50 eps/2
+    # = 3e-6 relative, plus ~1e-6 from each residual's rounding.
+    np.testing.assert_allclose(np.asarray(jax.jit(jax.vmap(f))(ys)), eager, rtol=1e-5)
+    np.testing.assert_allclose(float(jax.jit(f)(ys[0])), eager[0], rtol=1e-5)
     # hinge_loss is svr_objective / (C N).
     so = float(R.svr_objective(p, x, ys[0], C=3.0, epsilon=0.1))
+    # The same sum, scaled differently: a few roundings (~3e-7).
     assert float(R.hinge_loss(p, x, ys[0], C=3.0, epsilon=0.1)) == pytest.approx(
         so / (3.0 * 50), rel=1e-6
     )
-    # A mask drops frames: the same as slicing them away.
+    # A mask drops frames: the same as slicing them away. A 50-term (20 zeros) and a 30-term
+    # sum reduce in other orders: <= 30 eps/2 ~ 2e-6 relative.
     mask = jnp.arange(50) < 30
     assert float(R.hinge_loss(p, x, ys[0], C=1.0, epsilon=0.1, mask=mask)) == pytest.approx(
-        float(R.hinge_loss(p, x[:30], ys[0, :30], C=1.0, epsilon=0.1)), rel=1e-6
+        float(R.hinge_loss(p, x[:30], ys[0, :30], C=1.0, epsilon=0.1)), rel=1e-5
     )
 
 
@@ -312,19 +325,26 @@ def test_clip_score_map(fitted):
     model = R.fit_hinge_regressor(x, y, score_map="clip")
     raw = np.asarray(R.predict_raw(model, x))
     assert raw.min() < 0 and raw.max() > 1  # the clip is exercised
-    np.testing.assert_array_equal(np.asarray(R.predict(model, x)), np.clip(raw, 0, 1))
+    # predict and predict_raw are separate XLA programs; raw is a 20-term float32 dot with
+    # sum|x w| <= 25: <= 20 eps/2 * 25 = 3e-5 apart in the worst order (the clip is exact).
+    np.testing.assert_allclose(np.asarray(R.predict(model, x)), np.clip(raw, 0, 1), atol=3e-5)
 
 
 def test_model_is_a_pytree_under_jit(fitted):
     model, x, _ = fitted
     leaves = jax.tree_util.tree_leaves(model)
     assert all(isinstance(leaf, jax.Array) for leaf in leaves)
+    # Another program (vmap: a dot per frame) may round raw by up to 3e-5 (see
+    # test_clip_score_map); the CDF map's slope is <= 0.17, so scores move by <= 5e-6.
     np.testing.assert_allclose(
-        np.asarray(jax.jit(R.predict)(model, x)), np.asarray(R.predict(model, x)), rtol=1e-6
+        np.asarray(jax.jit(R.predict)(model, x)),
+        np.asarray(R.predict(model, x)),
+        rtol=1e-6,
+        atol=5e-6,
     )
     per_frame = jax.vmap(R.predict, in_axes=(None, 0))(model, jnp.asarray(x[:7]))
     np.testing.assert_allclose(
-        np.asarray(per_frame), np.asarray(R.predict(model, x[:7])), rtol=1e-6, atol=1e-7
+        np.asarray(per_frame), np.asarray(R.predict(model, x[:7])), rtol=1e-6, atol=5e-6
     )
 
 
@@ -335,20 +355,25 @@ def test_from_params_and_state_round_trip(fitted):
     blob = serialization.msgpack_serialize({"r": R.to_state(model)})
     back = R.from_state(serialization.msgpack_restore(blob)["r"])
     assert back.score_map == "cdf"
+    # msgpack keeps the float32 leaves bit for bit; the same program on them: exact.
     np.testing.assert_array_equal(np.asarray(R.predict(back, x)), np.asarray(R.predict(model, x)))
     # Jointly trained params without training features: the "clip" map, also as a bare dict.
     raw = R.from_params(model.params)
     assert raw.score_map == "clip" and raw.knots.shape == (0,)
     expect = np.clip(x @ np.asarray(model.params["w"]) + float(model.params["b"]), 0, 1)
-    np.testing.assert_allclose(np.asarray(R.predict(raw, x)), expect, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(R.predict(model.params, x)), expect, rtol=1e-5, atol=1e-6)
+    # numpy's float32 matmul vs XLA's dot: 20 terms, sum|x w| <= 25: <= 3e-5 in the worst order.
+    np.testing.assert_allclose(np.asarray(R.predict(raw, x)), expect, rtol=1e-5, atol=3e-5)
+    np.testing.assert_allclose(np.asarray(R.predict(model.params, x)), expect, rtol=1e-5, atol=3e-5)
     back_raw = R.from_state(
         serialization.msgpack_restore(serialization.msgpack_serialize(R.to_state(raw)))
     )
     assert back_raw.score_map == "clip"
     # With training features, from_params fits the cdf map as fit_hinge_regressor does.
     again = R.from_params(model.params, x, mean=model.mean, scale=model.scale)
-    np.testing.assert_allclose(np.asarray(again.knots), np.asarray(model.knots), rtol=1e-6)
+    # Quantiles of raw predictions, maybe from another program: <= 3e-5 (see above), or exact.
+    np.testing.assert_allclose(
+        np.asarray(again.knots), np.asarray(model.knots), rtol=1e-6, atol=3e-5
+    )
     with pytest.raises(ValueError, match="train_features"):
         R.from_params(model.params, score_map="cdf")
 

@@ -20,6 +20,7 @@ def test_stack_flows_matches_numpy_loop_and_channel_order():
         ref[..., 2 * k] = flows[k, ..., 0]  # dx of flow k
         ref[..., 2 * k + 1] = flows[k, ..., 1]  # dy of flow k
     for fn in (st.stack_flows, jax.jit(st.stack_flows)):
+        # Stacking only moves values (no arithmetic): exact, here and below.
         np.testing.assert_array_equal(np.asarray(fn(flows)), ref)
     np.testing.assert_array_equal(np.asarray(st.unstack_flows(ref)), flows)
     batch = np.stack([flows, flows[::-1]])
@@ -49,10 +50,13 @@ def _numpy_trajectory_stack(flows):
 def test_trajectory_stack_matches_numpy_reference():
     flows = random_flows(seed=1)
     ref = _numpy_trajectory_stack(flows)
+    # float32 positions (~1e-6 px rounding per step) are amplified by this random field's
+    # gradients (up to ~10 / px) along 4 steps: emulating +-1 ulp per step and value in the
+    # float64 reference moves it by <= 3e-4 (300 draws; 4e-5 measured here): 1e-3.
     for fn in (st.trajectory_stack, jax.jit(st.trajectory_stack)):
-        np.testing.assert_allclose(np.asarray(fn(flows)), ref, atol=1e-4)
+        np.testing.assert_allclose(np.asarray(fn(flows)), ref, atol=1e-3)
     got = jax.vmap(st.trajectory_stack)(np.stack([flows, flows * 0.5]))
-    np.testing.assert_allclose(np.asarray(got[0]), ref, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(got[0]), ref, atol=1e-3)
 
 
 def test_trajectory_stack_on_known_motion():
@@ -70,13 +74,15 @@ def test_trajectory_stack_on_known_motion():
     x = x0
     for k in range(3):
         expect = a[k] + b * x
+        # A gentle field (gradient 0.02): float32 rounding, a few ulp of values ~2 (~1e-6).
         np.testing.assert_allclose(traj[3, int(x0), 2 * k], expect, atol=1e-5)
         np.testing.assert_allclose(traj[3, int(x0), 2 * k + 1], 0.0, atol=1e-6)
         x = x + expect
     plain = np.asarray(st.stack_flows(flows))
-    assert abs(plain[3, 10, 4] - traj[3, 10, 4]) > 0.05  # they differ for k > 0
+    assert abs(plain[3, 10, 4] - traj[3, 10, 4]) > 0.05  # they differ for k > 0 (by 0.068)
     # A uniform translation gives the same stack either way.
     flows_t = np.broadcast_to(np.array([1.3, -0.4], np.float32), (3, h, w, 2))
+    # Bilinear weights of a constant sum to 1 within ~2 ulp: ~3e-7 of 1.3.
     np.testing.assert_allclose(
         np.asarray(st.trajectory_stack(flows_t)), np.asarray(st.stack_flows(flows_t)), atol=1e-6
     )
@@ -85,15 +91,19 @@ def test_trajectory_stack_on_known_motion():
 def test_subtract_mean_displacement():
     stack = np.asarray(st.stack_flows(random_flows(seed=2))) + np.arange(8, dtype=np.float32)
     out = np.asarray(jax.jit(st.subtract_mean_displacement)(stack))
-    np.testing.assert_allclose(out.mean(axis=(0, 1)), 0.0, atol=1e-5)
-    np.testing.assert_allclose(out, stack - stack.mean(axis=(0, 1), keepdims=True), atol=1e-5)
+    # float32 means of 180 values up to ~13: with one accumulator the partial sums reach
+    # ~1300 and their roundings walk to ~2e-6 (std) in the mean; numpy's pairwise mean is
+    # closer. 3e-5 (x2 for the doubled stack) is ~15 std.
+    np.testing.assert_allclose(out.mean(axis=(0, 1)), 0.0, atol=3e-5)
+    np.testing.assert_allclose(out, stack - stack.mean(axis=(0, 1), keepdims=True), atol=3e-5)
     batched = np.asarray(st.subtract_mean_displacement(np.stack([stack, 2 * stack])))
-    np.testing.assert_allclose(batched[1], 2 * out, atol=1e-5)
+    np.testing.assert_allclose(batched[1], 2 * out, atol=6e-5)
 
 
 def test_flip_negates_x_and_twice_is_identity():
     stack = np.asarray(st.stack_flows(random_flows(seed=3)))
     f = np.asarray(jax.jit(st.flip_horizontal)(stack))
+    # Reversal and negation are exact in floating point (crops below: indexing, exact too).
     np.testing.assert_array_equal(f[..., 0::2], -stack[:, ::-1, 0::2])
     np.testing.assert_array_equal(f[..., 1::2], stack[:, ::-1, 1::2])
     np.testing.assert_array_equal(np.asarray(st.flip_horizontal(f)), stack)
@@ -103,7 +113,7 @@ def test_flip_negates_x_and_twice_is_identity():
         st.flip_horizontal(np.zeros((4, 4, 3)))
     # Physical check: a rightward translation flipped is a leftward translation.
     right = np.broadcast_to(np.array([2.0, 0.5], np.float32), (5, 6, 2))
-    np.testing.assert_allclose(np.asarray(st.flip_horizontal(right))[0, 0], [-2.0, 0.5])
+    np.testing.assert_allclose(np.asarray(st.flip_horizontal(right))[0, 0], [-2.0, 0.5])  # exact
 
 
 def test_random_flip_is_one_of_the_two():

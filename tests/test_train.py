@@ -123,6 +123,7 @@ def test_resume_gives_same_parameters_as_uninterrupted(tmp_path):
     for a, b in zip(
         jax.tree_util.tree_leaves(full), jax.tree_util.tree_leaves(resumed), strict=True
     ):
+        # The same compiled step on the same batches, restored bit for bit: exact.
         np.testing.assert_array_equal(a, b)
 
 
@@ -135,7 +136,7 @@ def test_interrupt_saves_then_resumes_exactly(tmp_path):
     for a, b in zip(
         jax.tree_util.tree_leaves(full), jax.tree_util.tree_leaves(resumed), strict=True
     ):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, b)  # same steps, same data, restored state: exact
 
 
 def test_nan_loss_stops_with_last_good_checkpoint_intact(tmp_path):
@@ -155,7 +156,7 @@ def test_nan_loss_stops_with_last_good_checkpoint_intact(tmp_path):
         jax.tree_util.tree_leaves(clean), jax.tree_util.tree_leaves(restored), strict=True
     ):
         assert np.all(np.isfinite(b))
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, b)  # the same 4 steps, then saved and restored: exact
 
 
 def test_checkpoint_rejects_other_model_and_shapes(tmp_path):
@@ -210,6 +211,7 @@ def test_two_stack_smoke_run_logs_and_resumes(tmp_path):
 def test_schedules(cfg, checks):
     sched = make_schedule(cfg)
     for step, want in checks.items():
+        # float32 schedules of values <= 2 (cos, powers of 0.1): a few ulp, ~2e-7.
         assert float(sched(step)) == pytest.approx(want, abs=1e-6)
 
 
@@ -222,6 +224,7 @@ def test_sgd_weight_decay_on_kernels_only():
     params = {"kernel": jnp.ones((2, 2)), "bias": jnp.ones((2,))}
     zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
     upd, _ = opt.update(zeros, opt.init(params), params)
+    # float32(0.1) * 1: 1.5e-8 relative from 0.1, inside the default rtol 1e-7; bias exact 0.
     np.testing.assert_allclose(upd["kernel"], -0.1 * np.ones((2, 2)))
     np.testing.assert_allclose(upd["bias"], np.zeros(2))
     for name in ("adam", "adamw"):

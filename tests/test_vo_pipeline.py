@@ -17,16 +17,17 @@ def test_umeyama_and_ate_recover_a_similarity():
     R = syn.se3_matrix([0.3, -0.2, 0.5], [0, 0, 0])[:3, :3]
     q = 2.5 * p @ R.T + np.array([1.0, -2.0, 0.5])
     s, R_est, t = umeyama(p, q)
+    # float64 SVD of exact data: ~1e-15, far inside approx's 1e-6 and allclose's 1e-5.
     assert s == pytest.approx(2.5) and np.allclose(R_est, R) and np.allclose(t, [1.0, -2.0, 0.5])
     T_gt = np.tile(np.eye(4), (30, 1, 1))
     T_gt[:, :3, 3] = q
     T_est = np.tile(np.eye(4), (30, 1, 1))
     T_est[:, :3, 3] = p
-    assert ate(T_est, T_gt) == pytest.approx(0.0, abs=1e-9)
+    assert ate(T_est, T_gt) == pytest.approx(0.0, abs=1e-9)  # float64 residuals ~1e-15
     assert ate(T_est, T_gt, align="se3") > 0.5
-    assert pose_error(T_gt[0], T_gt[0]) == (0.0, 0.0)
+    assert pose_error(T_gt[0], T_gt[0]) == (0.0, 0.0)  # a pose against itself: exactly 0
     e, frac = idepth_error(np.array([[0.5, 0.0], [0.25, 1.0]]), np.array([[2.0, 1.0], [2.0, 0.0]]))
-    assert e == pytest.approx(0.25) and frac == pytest.approx(0.75)
+    assert e == pytest.approx(0.25) and frac == pytest.approx(0.75)  # exact binary values
     with pytest.raises(ValueError, match="align"):
         ate(T_est, T_gt, align="bogus")
 
@@ -42,6 +43,7 @@ def test_local_map_backprojects_with_variance():
     lm = local_map(idepth, var, K, max_depth=50.0, max_rel_std=0.5)
     pts, dvar = lm.compact()
     assert pts.shape == (1, 3)
+    # float32 unprojection and var / d^4: a few roundings, relative (no cancellation): ~5e-7.
     np.testing.assert_allclose(
         pts[0], [4 * (7 - K[0, 2]) / K[0, 0], 4 * (5 - K[1, 2]) / K[1, 1], 4.0], rtol=1e-5
     )

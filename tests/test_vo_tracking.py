@@ -38,12 +38,15 @@ def test_recovers_known_motion_and_beats_opencv(pairs, name):
     rot, tr = pose_error(np.asarray(r.T_cur_ref), p["T_cur_ref"])
     motion = np.linalg.norm(p["T_cur_ref"][:3, 3])
     assert bool(r.converged)
+    # Accuracy against the ground truth, not rounding: <= 0.02 deg and <= 4e-4 m on these
+    # pairs, float32 noise ~1e-6; the thresholds are 5x or more above.
     assert rot < 0.1 and tr < 0.01 * motion + 0.002, (rot, tr)
     assert float(r.good_ratio) > 0.9 and int(r.num_points) > 500
     ok, Rt = opencv_align(
         make_odometry(p["K"]), p["image_ref"], p["depth_ref"], p["image_cur"], p["depth_cur"]
     )
     rot_cv, tr_cv = pose_error(Rt, p["T_cur_ref"])
+    # OpenCV is 0.025-5.7 deg / 2.6e-3-0.77 m off here; the slack covers a tie at ~0 error.
     assert rot <= rot_cv + 1e-3 and tr <= tr_cv + 1e-4, ((rot, tr), (rot_cv, tr_cv), ok)
 
 
@@ -56,15 +59,31 @@ def test_eager_jit_vmap_identical(pairs):
     eager = [align(refs[i], ids[i], curs[i], K) for i in range(len(names))]
     jitted = jax.jit(lambda a, b, c: align(a, b, c, K))
     batch = align_batch(refs, ids, curs, K)
+    # Not bit-identical: eager (K an argument), jit (K a constant) and vmap are different XLA
+    # programs, so products may fuse and sums reduce in another order. The float32 LM ends at
+    # its noise floor: 1-ulp changes of all inputs move the pose by <= 3e-6 and flip the
+    # accept test (cost2 < cost) of steps that change the cost by ~1e-7, i.e. the accepted
+    # count (measured +-2). The cost is a mean over ~8500 points (reordered: ~sqrt(n) eps
+    # ~ 1e-5 relative); the ratios count pixels (one pixel ~ 5e-5). converged and num_points
+    # are decided with wide margins (good_ratio >= 0.5 at ~1, gradients vs min_grad): exact.
+    tol = {
+        "T_cur_ref": dict(rtol=0, atol=2e-5),
+        "cost": dict(rtol=1e-4),
+        "good_ratio": dict(rtol=0, atol=1e-3),
+        "good_area": dict(rtol=0, atol=1e-3),
+        "usage": dict(rtol=0, atol=1e-3),
+    }
     for i in range(len(names)):
         j = jitted(refs[i], ids[i], curs[i])
         for f in eager[i]._fields:
-            np.testing.assert_array_equal(
-                np.asarray(getattr(j, f)), np.asarray(getattr(eager[i], f))
-            )
-            np.testing.assert_array_equal(
-                np.asarray(getattr(batch, f))[i], np.asarray(getattr(eager[i], f))
-            )
+            want = np.asarray(getattr(eager[i], f))
+            for got in (np.asarray(getattr(j, f)), np.asarray(getattr(batch, f))[i]):
+                if f in tol:
+                    np.testing.assert_allclose(got, want, err_msg=f, **tol[f])
+                elif f == "iterations":
+                    assert abs(int(got) - int(want)) <= 4, (f, got, want)
+                else:
+                    np.testing.assert_array_equal(got, want, err_msg=f)
     assert batch.T_cur_ref.shape == (3, 4, 4) and batch.converged.shape == (3,)
 
 
@@ -76,6 +95,7 @@ def test_init_and_variance_weighting(pairs):
     T0 = syn.se3_matrix([0.0, 0.01, 0.0], [0.05, 0.0, 0.2]).astype(np.float32)
     r2 = align(p["image_ref"], d, p["image_cur"], p["K"], idepth_var_ref=var, T_init=T0)
     rot, tr = pose_error(np.asarray(r2.T_cur_ref), p["T_cur_ref"])
+    # Accuracy, not rounding: ~0 deg and 2.3e-4 m here.
     assert bool(r2.converged) and rot < 0.2 and tr < 0.01
     # A wrong pose (no iterations) scores a worse quality than the aligned one.
     bad = align(
@@ -87,6 +107,7 @@ def test_init_and_variance_weighting(pairs):
         T_init=T0,
         config=AlignConfig(iterations=(0, 0, 0, 0)),
     )
+    # good_ratio 0.88 vs 1.00 and cost 8.1 vs 0.15: margins far above float32 noise.
     assert float(bad.good_ratio) < float(r2.good_ratio) - 0.1 and float(bad.cost) > float(r2.cost)
 
 
@@ -118,9 +139,12 @@ def test_jacobian_matches_autodiff(pairs):
     assert np.median(rel) < 0.03, np.median(rel)
     # The weights are LSD-SLAM's: huber * 1 / (sigma_I^2 + var * (dr/dd)^2) <= 1 / sigma_I^2.
     w = np.asarray(res.weight)[np.asarray(res.valid)]
+    # 1 / sigma_I^2 in float32: a few eps relative (1e-5 allowed).
     assert np.all(w > 0) and np.all(w <= (255 / 4) ** 2 * (1 + 1e-5))
     H, g = ph.normal_equations(res)
-    np.testing.assert_allclose(H, H.T, rtol=1e-5)
+    # H_ij and H_ji sum (w J_i) J_j and (w J_j) J_i, rounded apart by ~eps of each term; the
+    # terms' |sum| is <= sqrt(H_ii H_jj) <= max|H|, so an atol of it where an entry cancels.
+    np.testing.assert_allclose(H, H.T, rtol=1e-5, atol=1e-5 * float(np.abs(np.asarray(H)).max()))
     assert np.all(np.linalg.eigvalsh(np.asarray(H, np.float64)) > 0)
 
 
@@ -143,6 +167,7 @@ def test_degenerate_input_is_finite_and_not_converged(pairs, case):
     assert not bool(r.converged)
     for f in r._fields:
         assert np.all(np.isfinite(np.asarray(getattr(r, f), np.float64))), f
+    # The pose stays T_init, only re-normalised through a quaternion: a few eps of entries <= 1.
     np.testing.assert_allclose(np.asarray(r.T_cur_ref), T0, atol=1e-6)
     # Saturating only the current image (over-exposure) loses tracking as well.
     if case == "saturated":

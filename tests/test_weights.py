@@ -48,6 +48,7 @@ def _torch_state(params):
 
 def _check_same(loaded, params, names):
     for n in names:
+        # Loading only transposes and copies float32 values: bit-identical.
         np.testing.assert_array_equal(loaded[n]["kernel"], params[n]["kernel"])
         np.testing.assert_array_equal(loaded[n]["bias"], params[n]["bias"])
 
@@ -73,7 +74,7 @@ def test_torchvision_npz_round_trip_gives_same_outputs(tmp_path):
     x = jnp.asarray(np.random.default_rng(0).uniform(size=(1, SIZE, SIZE, 3)), jnp.float32)
     a, _ = stack.apply({"params": params}, x)
     b, _ = stack.apply({"params": loaded}, x)
-    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, b)  # the same computation on bit-identical parameters
 
 
 def test_torchvision_pth_round_trip(tmp_path):
@@ -120,6 +121,8 @@ def test_torchvision_real_model_state_dict_matches_torch_features(tmp_path):
         fc6 = torch.relu(torch.flatten(f, 1) @ sd["classifier.1.weight"].T)
     stack = A.AlexNetStack(A.StackConfig(layout="torchvision"))
     _, inter = stack.apply({"params": loaded}, jnp.asarray(x))
+    # PyTorch sums convs of up to 2304 and fc6's 9216 terms in its own float32 order:
+    # ~sqrt(n) eps * sum|terms| (<~ 1.5) ~ 2e-5 per layer, on outputs <~ 0.08.
     np.testing.assert_allclose(
         np.asarray(inter["pool5"]), f.permute(0, 2, 3, 1).numpy(), rtol=1e-4, atol=1e-4
     )
@@ -161,8 +164,10 @@ def test_cross_modality_conv1_and_merge():
     rgb = np.random.default_rng(0).normal(size=(11, 11, 3, 8)).astype(np.float32)
     k20 = W.cross_modality_conv1(rgb, 20)
     assert k20.shape == (11, 11, 20, 8)
+    # mean * (3 / 20) vs (mean * 3) / 20 in float32: <= 3 roundings, relative: ~4e-7.
     np.testing.assert_allclose(k20[:, :, 7], rgb.mean(axis=2) * 3 / 20, rtol=1e-6)
-    # Response to a constant input is preserved.
+    # Response to a constant input is preserved: 20 equal terms summed (<= 20 eps relative)
+    # against a 3-term sum that may cancel (<= 2 ulp of partial sums < 7: atol 1e-6).
     np.testing.assert_allclose(k20.sum(axis=2), rgb.sum(axis=2), rtol=1e-5, atol=1e-6)
 
     cfg = A.two_stack_preset("smoke")
@@ -175,7 +180,8 @@ def test_cross_modality_conv1_and_merge():
     pre["conv1"]["kernel"] = pre["conv1"]["kernel"] + 1.0
     merged = W.merge_stack_params(params, pre, "temporal")
     got = np.asarray(merged["temporal"]["conv1"]["kernel"])
+    # merge calls the same numpy function on the same kernel: exact (default rtol 1e-7).
     np.testing.assert_allclose(got, W.cross_modality_conv1(pre["conv1"]["kernel"], 2 * L))
-    np.testing.assert_array_equal(
+    np.testing.assert_array_equal(  # the spatial stack is left as it was: identical
         merged["spatial"]["conv1"]["kernel"], params["spatial"]["conv1"]["kernel"]
     )

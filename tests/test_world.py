@@ -147,7 +147,11 @@ def test_depth_matches_analytic_intersections(analytic_scene, pose):
     assert same.mean() > 0.995  # only grazing pixels may differ in float32
     both = same & (ref_d > 0) & (ref_d < 60)
     assert both.sum() > 0.5 * ref_d.size
-    np.testing.assert_allclose(out["depth"][both], ref_d[both], rtol=2e-4, atol=1e-4)
+    # float32 vs float64 ray casting. Grazing hits on cylinders and ellipsoids are
+    # ill-conditioned: the root's sqrt(discriminant) turns its float32 rounding (~eps B^2)
+    # into up to sqrt(2 eps) ~ 3.5e-4 relative depth (9e-5 measured, a grazing bush pixel).
+    # Ground hits within 60 m (ray height component >= 0.025) stay within ~1e-5.
+    np.testing.assert_allclose(out["depth"][both], ref_d[both], rtol=1e-3, atol=1e-4)
     assert np.all(out["depth"][out["surface"] == SKY] == 0)
     assert set(np.unique(ref_c)) >= {GROUND, TRUNK}
 
@@ -159,8 +163,11 @@ def test_cap_is_visible_from_above(analytic_scene):
     out = render_poses(forest, fcfg, T, K, SIZE, cfg=RCFG)
     c = out["surface"][SIZE[1] // 2, SIZE[0] // 2]
     assert c == TRUNK
-    np.testing.assert_allclose(out["depth"][SIZE[1] // 2, SIZE[0] // 2], 4.0 - 2.5, rtol=1e-2)
-    assert np.allclose(out["normal"][SIZE[1] // 2, SIZE[0] // 2], [0, 0, 1], atol=1e-3)
+    # Geometry: the centre pixel is 0.5 px off the optical axis, which is 0.01 rad off the
+    # vertical, so its z-depth to the cap is 1.5 m within ~1.2e-4 relative (float32: ~1e-7).
+    np.testing.assert_allclose(out["depth"][SIZE[1] // 2, SIZE[0] // 2], 4.0 - 2.5, rtol=1e-3)
+    # The upright trunk's cap normal is its axis, exactly (0, 0, 1) up to float32 rounding.
+    assert np.allclose(out["normal"][SIZE[1] // 2, SIZE[0] // 2], [0, 0, 1], atol=1e-6)
 
 
 @pytest.fixture(scope="module")
@@ -185,7 +192,12 @@ def test_pixels_project_back_onto_the_surfaces_they_hit(real_view):
     s, inst = out["surface"], out["instance"]
     g = s == GROUND
     assert g.sum() > 100
-    np.testing.assert_allclose(p_w[g][:, 2], 0.0, atol=2e-3)
+    # Ground rays near the horizon are ill-conditioned: their height component d_z (down to
+    # -1.7e-5 here, depths to 1e5 m) is a float32 sum of terms ~1 that may round by ~2.4e-7,
+    # so the renderer's depth o_z / |d_z| and this float64 reconstruction disagree in height
+    # by up to ~2.4e-7 z; plus float32 rounding of nearby depths (~1e-6 m).
+    err_g = np.abs(p_w[g][:, 2])
+    assert np.all(err_g <= 1e-5 + 3e-7 * z[g]), (err_g.max(), z[g][np.argmax(err_g)])
     tr = np.nonzero(s == TRUNK)
     assert len(tr[0]) > 50
     for y, x in zip(*tr, strict=True):
@@ -196,11 +208,14 @@ def test_pixels_project_back_onto_the_surfaces_they_hit(real_view):
             forest.trunk_axis[i : i + 1].astype(float),
             forest.trunk_height[i : i + 1].astype(float),
         )[0, 0]
+        # float32 depth (rounding ~eps z; <= 3.5e-4 z along the ray at grazing hits, which
+        # moves the point along the surface, not off it): 2e-3 of the depth.
         assert abs(dist - forest.trunk_radius[i]) < 2e-3 * max(1.0, z[y, x])
     cr = s == CROWN
     assert cr.sum() > 50
     i = inst[cr]
     q = (p_w[cr] - forest.crown_center[i]) / forest.crown_axes[i]
+    # As for trunks: float32 depths of points <~ 40 m away on crowns of axes >~ 1 m: ~1e-5.
     np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=2e-3)
     assert np.all(inst[(s == GROUND) | (s == SKY)] == -1)
 
@@ -241,14 +256,24 @@ def test_render_eager_jit_and_vmap_agree(real_view):
     # grazing ground rays near the horizon amplify.
     assert np.mean(np.asarray(eager["surface"]) == out["surface"]) > 0.998
     same = np.asarray(eager["surface"]) == out["surface"]
-    np.testing.assert_allclose(np.asarray(eager["depth"])[same], out["depth"][same], rtol=1e-3)
+    # Depth on pixels of the same class: grazing trunk/crown hits <= sqrt(2 eps) ~ 3.5e-4
+    # relative (see test_depth_matches_analytic_intersections); grazing ground rays, whose
+    # height component d_z ~ o_z / z is a float32 sum of terms ~1 rounding by ~2.4e-7, up to
+    # ~2.4e-7 z / o_z relative (o_z = 1.8 m): (1e-3 + 2e-7 z) relative.
+    e_d, o_d = np.asarray(eager["depth"])[same], out["depth"][same]
+    assert np.all(np.abs(e_d - o_d) <= (1e-3 + 2e-7 * o_d) * o_d), np.abs(e_d - o_d).max()
     assert np.median(np.abs(np.asarray(eager["depth"]) - out["depth"])) < 1e-5
     np.testing.assert_allclose(
         np.asarray(eager["radiance"])[same], out["radiance"][same], atol=2e-2
     )
     T2 = np.stack([T, stereo_poses(T, 0.5)])
     both = render_poses(forest, fcfg, T2, K, SIZE, cfg=cfg, batch=2)
-    np.testing.assert_array_equal(both["depth"][0], out["depth"])  # same compiled code
+    # A batch of 2 is another compiled program than the default (padded) batch of 8 that
+    # rendered `out`: the same per-pixel arithmetic, maybe fused otherwise: bounds as above.
+    same2 = both["surface"][0] == out["surface"]
+    assert same2.mean() > 0.998
+    b_d, o_d2 = both["depth"][0][same2], out["depth"][same2]
+    assert np.all(np.abs(b_d - o_d2) <= (1e-3 + 2e-7 * o_d2) * o_d2), np.abs(b_d - o_d2).max()
     assert not np.allclose(both["depth"][1], out["depth"])
 
 
@@ -259,6 +284,7 @@ def test_render_rejects_bad_pose(real_view):
 
 
 def test_forest_density_presets_and_textures():
+    # Constants (approx: float rounding of 1/36 written another way).
     assert ForestConfig.preset("high_density").density == pytest.approx(1 / 36)
     assert ForestConfig.preset("low_density").density == pytest.approx(1 / 144)
     assert ForestConfig.preset("winter").season == "winter"
@@ -267,14 +293,14 @@ def test_forest_density_presets_and_textures():
     cfg = ForestConfig.preset("low_density", min_gap=0.0, trunk_radius=(0.01, 0.01))
     f = generate_forest(cfg, np.random.default_rng(0), half_size=100.0)
     expect = cfg.density * 200.0**2
-    assert abs(f.num_trees - expect) < 4 * np.sqrt(expect)
+    assert abs(f.num_trees - expect) < 4 * np.sqrt(expect)  # 4 Poisson std (seeded)
     f2 = generate_forest(
         ForestConfig.preset("high_density"), np.random.default_rng(0), half_size=30
     )
     d = np.hypot(*(f2.trunk_base[:, None, :2] - f2.trunk_base[None, :, :2]).transpose(2, 0, 1))
     d[np.diag_indices_from(d)] = np.inf
     gap = d - f2.trunk_radius[:, None] - f2.trunk_radius[None, :]
-    assert gap.min() >= 0.5 - 1e-4
+    assert gap.min() >= 0.5 - 1e-4  # float32 positions ~30 m: ulp 2e-6
     # Winter snow has much less ground texture than summer leaf litter (clean renders).
     T = _look((0.0, 0.0, 1.5), 0.0, 0.5)  # looking down at the ground
     stds = {}
@@ -295,6 +321,8 @@ def test_auto_exposure_lags_and_saturates():
     b = np.r_[np.full(10, 0.05), np.full(30, 0.8)]  # leaving shade: 16x brighter
     gains, nxt = fx.auto_exposure_gains(jnp.asarray(b), cfg)
     gains = np.asarray(gains)
+    # Each float32 step rounds the gain by ~5 eps relative, and the update contracts gain
+    # errors by (1 - rate) = 0.8: at most ~5 eps / rate = 25 eps (3e-6) from the exact gains.
     np.testing.assert_allclose(gains[:10], 0.2 / 0.05, rtol=1e-5)  # converged in the shade
     # Reference: log-gain error shrinks by (1 - rate) each frame after the jump.
     err = np.log(gains[10:] * 0.8 / 0.2)
@@ -308,11 +336,12 @@ def test_auto_exposure_lags_and_saturates():
     assert np.all(np.asarray(late) < 0.99)
     off, _ = fx.auto_exposure_gains(jnp.asarray(b), EffectsConfig(auto_exposure=False))
     np.testing.assert_array_equal(np.asarray(off), 1.0)
-    # jit and vmap agree with eager.
+    # jit and vmap agree with eager: other programs, each within ~3e-6 of the exact gains
+    # (see above), so within 2 x 3e-6 of each other.
     g_jit = jax.jit(lambda x: fx.auto_exposure_gains(x, cfg)[0])(jnp.asarray(b))
-    np.testing.assert_allclose(np.asarray(g_jit), gains, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(g_jit), gains, rtol=6e-6)
     g_vm = jax.vmap(lambda x: fx.auto_exposure_gains(x, cfg)[0])(jnp.stack([b, b]))
-    np.testing.assert_allclose(np.asarray(g_vm)[1], gains, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(g_vm)[1], gains, rtol=6e-6)
 
 
 def _impulse(h=41, w=81):
@@ -331,7 +360,9 @@ def test_motion_blur_length_grows_with_angular_velocity():
         out = np.asarray(
             fx.motion_blur(img, depth, K, jnp.array([0.0, w, 0.0]), jnp.zeros(3), T, 33)
         )
-        np.testing.assert_allclose(out.sum(), img.sum(), rtol=1e-2)  # energy (nearly) kept
+        # Energy (nearly) kept: the gathered trail's bilinear weights do not sum to exactly 1
+        # where the flow varies over the image (not rounding; 0.1% measured).
+        np.testing.assert_allclose(out.sum(), img.sum(), rtol=1e-2)
         cols = np.nonzero(out[20, :, 0] > 1e-4)[0]
         lengths.append(cols.max() - cols.min())
         # The trail is horizontal for a yaw rate (rotation about camera y).
@@ -339,16 +370,18 @@ def test_motion_blur_length_grows_with_angular_velocity():
     assert lengths[0] == 0 and lengths[1] < lengths[2] < lengths[3]
     f = float(K[0, 0])
     for w, n in zip((2.0, 4.0), lengths[2:], strict=True):
-        assert abs(n - f * w * T) <= 2.0  # f * omega * shutter pixels
+        assert abs(n - f * w * T) <= 2.0  # f * omega * shutter pixels (trail ends: +-1 px each)
     # Identity without motion, and jit/vmap equal eager.
     zero = fx.motion_blur(img, depth, K, jnp.zeros(3), jnp.zeros(3), T, 9)
-    np.testing.assert_allclose(np.asarray(zero), np.asarray(img), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(zero), np.asarray(img), atol=1e-6)  # 9 x v / 9: ulps
     args = (img, depth, K, jnp.array([0.3, 2.0, 0.1]), jnp.array([0.5, 0.0, 1.0]))
     ref = fx.motion_blur(*args, T, 9)
     jit = jax.jit(lambda *a: fx.motion_blur(*a, T, 9))(*args)
     vm = jax.vmap(lambda i: fx.motion_blur(i, *args[1:], T, 9))(jnp.stack([img, img]))
-    np.testing.assert_allclose(np.asarray(jit), np.asarray(ref), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(vm)[1], np.asarray(ref), atol=1e-6)
+    # Other programs round the sample positions (x + flow at x <= 81: ulp 7.6e-6) apart by a
+    # few 1e-6 px; the impulse's bilinear footprint has slope <= 1 per px: <~ 5e-6.
+    np.testing.assert_allclose(np.asarray(jit), np.asarray(ref), atol=5e-6)
+    np.testing.assert_allclose(np.asarray(vm)[1], np.asarray(ref), atol=5e-6)
 
 
 def test_translation_blur_depends_on_depth():
@@ -369,6 +402,8 @@ def test_translation_blur_depends_on_depth():
 def test_sensor_noise_statistics():
     sig = jnp.full((200, 200, 3), 0.25)
     out = np.asarray(fx.sensor_noise(sig, jax.random.key(0), 0.01, 0.002))
+    # Statistical (threefry: the same draws everywhere): the mean of 1.2e5 samples of std
+    # 0.025 has std 7e-5 (1e-3 is 14 std); the std's relative std is 1 / sqrt(2N) = 2e-3.
     assert abs(out.mean() - 0.25) < 1e-3
     np.testing.assert_allclose(out.std(), np.sqrt(0.002 * 0.25 + 0.01**2), rtol=0.02)
     out2 = np.asarray(fx.sensor_noise(sig, jax.random.key(1), 0.01, 0.002))
@@ -379,6 +414,7 @@ def test_vignetting_falloff():
     K = jnp.asarray(intrinsics((64, 48), 60.0), jnp.float32)
     v = np.asarray(fx.vignetting_map(48, 64, K, 0.4))
     assert v.max() <= 1.0 and v[24, 32] > 0.999
+    # float32 falloff of values <= 1: a few ulp; mirrored offsets from the centre are exact.
     np.testing.assert_allclose([v[0, 0], v[0, 63], v[47, 0], v[47, 63]], 0.6, atol=1e-5)
     np.testing.assert_allclose(v, v[::-1, ::-1], atol=1e-6)  # symmetric about the centre
 
@@ -386,10 +422,12 @@ def test_vignetting_falloff():
 def test_lens_glare_veils_only_with_a_bright_source():
     rng = np.random.default_rng(1)
     rad = jnp.asarray(rng.uniform(0, 1.0, (30, 40, 3)), jnp.float32)
+    # Nothing above the threshold: the veil is exactly 0 and rad + 0 is rad.
     np.testing.assert_array_equal(np.asarray(fx.lens_glare(rad, 0.5, 4.0)), np.asarray(rad))
     sun = rad.at[10:13, 20:23].set(200.0)  # a sun disk of 9 pixels
     out = np.asarray(fx.lens_glare(sun, 0.5, 4.0))
     veil = 0.5 * 9 * (200.0 - 4.0) / (30 * 40)
+    # A float32 mean of 9 exact excesses and 1191 zeros, a product and a sum: a few ulp.
     np.testing.assert_allclose(out[0, 0], np.asarray(sun)[0, 0] + veil, rtol=1e-5)
     # The veil lowers the contrast of the display image at the same exposure.
     img = np.asarray(fx.to_display(jnp.asarray(out) * 0.5))
@@ -404,6 +442,7 @@ def test_all_effects_off_is_the_clean_render():
     K = jnp.asarray(intrinsics((32, 24), 60.0), jnp.float32)
     args = (rad, depth, K, 1.0, jnp.array([0.0, 3.0, 0.0]), jnp.ones(3), jax.random.key(0))
     off = fx.camera_image(*args, EffectsConfig.off())
+    # Every effect off: rad * 1.0 (exact), then the same to_display ops, eagerly: exact.
     np.testing.assert_array_equal(np.asarray(off), np.asarray(fx.to_display(rad)))
     on = fx.camera_image(*args, EffectsConfig())
     assert not np.allclose(np.asarray(on), np.asarray(off))
@@ -425,6 +464,7 @@ def test_flight_is_smooth_collision_free_and_has_all_segments():
     p = fl.T_w_c[:, :3, 3]
     speed = np.linalg.norm(np.diff(p, axis=0), axis=-1) * cfg.fps
     cruise = (labels[1:] == "cruise") & (labels[:-1] == "cruise")
+    # Behaviour of the flight generator (not rounding), as the thresholds below.
     assert abs(np.median(speed[cruise]) - 1.5) < 0.1
     acc = np.linalg.norm(np.diff(p, 2, axis=0), axis=-1) * cfg.fps**2
     assert acc.max() < 12.0  # dynamically plausible (about 1 g at most)
@@ -441,6 +481,7 @@ def test_flight_is_smooth_collision_free_and_has_all_segments():
         cleared.trunk_axis.astype(float),
         cleared.trunk_height.astype(float),
     )
+    # 1e-6: float64 rounding of distances ~100 m (~1e-14) against the generator's own check.
     assert (dist - cleared.trunk_radius[None]).min() >= cfg.clearance_m - 1e-6
     og = labels == "open_ground"
     d_og = dist[og] - cleared.trunk_radius[None]
@@ -452,10 +493,12 @@ def test_camera_velocities_match_known_motion():
     t = np.arange(30) / fps
     T = np.stack([camera_pose([1.5 * ti, 0.0, 2.0], 0.8 * ti) for ti in t])
     omega, vel = camera_velocities(T, fps)
+    # Constant rates: differences of float64 poses are exact up to rounding (~1e-15 / dt =
+    # 2e-14); 1e-9 still shows a timing error of 1e-6 (1e-3 would hide a 0.1 % one).
     # yaw about world z = about camera -y for a level camera
-    np.testing.assert_allclose(omega[5:-5], [[0.0, -0.8, 0.0]] * 20, atol=1e-3)
+    np.testing.assert_allclose(omega[5:-5], [[0.0, -0.8, 0.0]] * 20, atol=1e-9)
     speed = np.linalg.norm(vel, axis=-1)
-    np.testing.assert_allclose(speed[1:-1], 1.5, rtol=1e-3)
+    np.testing.assert_allclose(speed[1:-1], 1.5, rtol=1e-9)
     R = camera_pose([0, 0, 0], 0.3, 0.2, -0.1)[:3, :3]
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(so3_log(np.eye(3)), 0.0, atol=1e-12)
@@ -477,7 +520,7 @@ def test_simulate_sequence_contract(small_seq):
     assert s.depths.shape == (n, h, w) and s.stereo_depths.shape == (n, h, w)
     assert s.poses.shape == (n, 4, 4) and s.K.shape == (3, 3)
     assert s.baseline == pytest.approx(0.12) and s.fps == 20.0
-    np.testing.assert_allclose(s.timestamps, np.arange(n) / 20.0)
+    np.testing.assert_allclose(s.timestamps, np.arange(n) / 20.0)  # the same formula: exact
     assert 0.0 <= s.frames.min() and s.frames.max() <= 1.0
     for key in ("segments", "exposure_gain", "overexposed_fraction", "blur_px", "sun_in_view"):
         assert len(s.meta[key]) == n, key
@@ -504,7 +547,7 @@ def test_simulation_is_deterministic_by_seed(small_seq):
         (small_seq.poses, again.poses),
         (small_seq.right_frames, again.right_frames),
     ):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, b)  # the same seed and programs: bit-identical
     assert small_seq.meta == again.meta
     other = simulate_sequence(seed=6, num_frames=12, image_size=SIZE, forest="summer")
     assert not np.array_equal(other.frames, small_seq.frames)
@@ -534,6 +577,7 @@ def test_stereo_depth_close_to_exact_depth():
     depth = sgbm_depth(left, right, 200.0, 0.1, StereoConfig(num_disparities=32))
     valid = depth[:, 40:] > 0
     assert valid.mean() > 0.8
+    # SGBM, not rounding: an exact 8 px shift (1/16 px disparity steps); 2% is 0.16 px.
     np.testing.assert_allclose(np.median(depth[:, 40:][valid]), 200.0 * 0.1 / 8.0, rtol=0.02)
 
 
