@@ -5,6 +5,7 @@ device."""
 
 from __future__ import annotations
 
+import abc
 import functools
 import time
 from collections.abc import Iterable, Iterator
@@ -23,7 +24,7 @@ from introspect_jax.perception.files import load_params, save_params
 from introspect_jax.perception.interface import NotFittedError, PerceptionOutput
 
 
-class LearnedPerception:
+class LearnedPerception(abc.ABC):
     """What the learned estimators share: parameters fitted (``fit``) or loaded (``load``),
     then ``run`` over sequences in batches with one jitted inference function.
 
@@ -52,8 +53,9 @@ class LearnedPerception:
         if self.params is None:
             raise NotFittedError(f"{self.name}: call fit(train_sequences) or load(path) before run")
 
+    @abc.abstractmethod
     def _abstract_params(self):
-        raise NotImplementedError
+        """The parameter tree's shapes (``jax.ShapeDtypeStruct`` leaves): ``load``'s target."""
 
     def infer_fn(self, size: tuple[int, int]):
         """``rgb float32 (B, H, W, 3) -> (idepth (B, H, W), var (B, H, W))``, jitted.
