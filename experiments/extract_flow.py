@@ -19,7 +19,7 @@ from __future__ import annotations
 import sys
 
 from introspect_jax import parallel
-from introspect_jax.cli import make_parser, setup
+from introspect_jax.cli import main_guard, make_parser, setup
 from introspect_jax.data.formats import open_sequences
 from introspect_jax.runs import extract_flow
 
@@ -33,16 +33,19 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="sequence folders (ours, TUM RGB-D, KITTI), or folders holding them",
     )
-    args, cfg, workdir = setup(parser, argv, extract_flow.Config, extract_flow.preset, "flow")
+    parser.add_argument(
+        "--skip-bad", action="store_true", help="skip (and list) sequences that cannot be read"
+    )
+    args, cfg, workdir = setup(parser, argv, extract_flow.Config, extract_flow.preset, None)
     if args.input and args.sequences:
         parser.error("give --input (videos) or --sequences, not both")
     source = args.input or None
     if args.sequences:
         try:
-            source = open_sequences(args.sequences)
+            source = open_sequences(args.sequences, skip_bad=args.skip_bad)
         except (FileNotFoundError, ValueError) as e:
             parser.error(f"--sequences: {e}")
-    if not args.workdir:
+    if not workdir:
         workdir = str(extract_flow.default_store(args.data_root, builtin=source is None))
     report = extract_flow.run(cfg, workdir, source=source, progress=not args.no_progress)
     if parallel.is_main_process():
@@ -51,4 +54,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main_guard(main))

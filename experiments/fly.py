@@ -23,7 +23,7 @@ from __future__ import annotations
 import sys
 import time
 
-from introspect_jax.cli import make_parser, setup
+from introspect_jax.cli import main_guard, make_parser, setup
 from introspect_jax.runs import fly
 
 
@@ -57,4 +57,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main_guard(main))

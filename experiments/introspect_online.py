@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import sys
 
-from introspect_jax.cli import make_parser, setup
+from introspect_jax.cli import main_guard, make_parser, setup
 from introspect_jax.runs import online
 
 
@@ -41,4 +41,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    sys.exit(main() and 0)
+    sys.exit(main_guard(main))

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import sys
 
-from introspect_jax.cli import make_parser, setup
+from introspect_jax.cli import main_guard, make_parser, setup
 from introspect_jax.runs import forest
 
 
@@ -27,14 +27,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--samples", metavar="DIR", help="write the documentation's sample images into DIR"
     )
-    args, cfg, workdir = setup(parser, argv, forest.Config, forest.preset, "forest")
+    args, cfg, workdir = setup(parser, argv, forest.Config, forest.preset, None)
     if args.samples:
         from introspect_jax.world.samples import write_sample_images
 
         for path in write_sample_images(args.samples):
             print(path)
         return 0
-    workdir = args.workdir or str(forest.folder(cfg, args.data_root))
+    workdir = workdir or str(forest.folder(cfg, args.data_root))
     info = forest.run(cfg, workdir, progress=not args.no_progress)
     n_train = sum(e["split"] == "train" for e in info["sequences"])
     print(
@@ -45,4 +45,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main_guard(main))

@@ -21,7 +21,7 @@ import json
 import os
 import sys
 
-from introspect_jax.cli import make_parser, setup
+from introspect_jax.cli import main_guard, make_parser, setup
 from introspect_jax.runs import pretrain
 
 
@@ -61,4 +61,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    sys.exit(main() and 0)
+    sys.exit(main_guard(main))

@@ -22,7 +22,7 @@ import json
 import os
 import sys
 
-from introspect_jax.cli import make_parser, setup
+from introspect_jax.cli import main_guard, make_parser, setup
 from introspect_jax.data.formats import open_sequences
 from introspect_jax.models.weights import WeightFileError
 from introspect_jax.runs import forest, introspection
@@ -32,6 +32,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser = make_parser(__doc__, data=True)
     parser.add_argument("--train", nargs="+", default=[], help="training sequence folders")
     parser.add_argument("--val", nargs="+", default=[], help="validation sequence folders")
+    parser.add_argument(
+        "--skip-bad", action="store_true", help="skip (and list) sequences that cannot be read"
+    )
     parser.add_argument("--imagenet-weights", default="", help="spatial conv1-5 (.npy/.pth/.npz)")
     parser.add_argument("--imagenet-layout", default="caffe", choices=("caffe", "torchvision"))
     parser.add_argument("--temporal-weights", default="", help="pretrain_flow.py run folder")
@@ -44,7 +47,9 @@ def main(argv: list[str] | None = None) -> dict:
     split = {}
     for flag in ("train", "val"):
         try:
-            split[flag] = open_sequences(getattr(args, flag)) if args.train else None
+            split[flag] = (
+                open_sequences(getattr(args, flag), skip_bad=args.skip_bad) if args.train else None
+            )
         except (FileNotFoundError, ValueError) as e:
             parser.error(f"--{flag}: {e}")
     for flag in ("imagenet_weights", "temporal_weights"):
@@ -77,4 +82,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    sys.exit(main() and 0)
+    sys.exit(main_guard(main))

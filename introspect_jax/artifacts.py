@@ -14,12 +14,21 @@ checks what it reads against what it expects; this module only writes and reads 
 
 Owners raise :class:`ArtifactError` (or a subclass of it) for their own checks, so a caller
 catching ``ArtifactError`` sees every artifact problem, each naming its file.
+
+Also here, because every run needs them: :func:`load_data_pickle`, which reads a pickled weight
+file (``bvlc_alexnet.npy``) through a restricted unpickler that runs nothing from the file;
+:func:`ensure_writable_dir`, which checks a run folder can be written before any work starts;
+and :func:`storage_error` / :func:`describe_storage_error`, which find a full disk or a
+read-only folder behind any error and say it in one line (:func:`introspect_jax.cli.main_guard`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import os
+import pickle
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -137,3 +146,171 @@ def load_artifact(
     pfile = folder / params_file if not path.is_file() else path
     meta = read_meta(folder / meta_file, written_by=written_by)
     return read_tree(pfile, written_by=written_by), meta, pfile
+
+
+# ---------------------------------------------------------------------------------------------
+# Pickled weight files, read without running code.
+
+
+class UnsafePickleError(ArtifactError):
+    """A pickle that asks for something other than plain data (the message names the file and
+    the refused class); nothing it holds was run."""
+
+
+def _reconstruct(cls, *args):
+    if cls is not np.ndarray:
+        raise pickle.UnpicklingError(f"array reconstruction of {cls!r} (only numpy.ndarray)")
+    return np.ndarray.__new__(np.ndarray, *args)
+
+
+def _latin1(text, encoding="latin1"):
+    # Python 3 writes bytes into a protocol-2 pickle as _codecs.encode(text, "latin1").
+    if str(encoding).lower().replace("-", "") != "latin1" or not isinstance(text, str):
+        raise pickle.UnpicklingError(f"_codecs.encode with encoding {encoding!r}")
+    return text.encode("latin1")
+
+
+def _scalar(dtype, *args):
+    from numpy._core.multiarray import scalar
+
+    if not isinstance(dtype, np.dtype) or dtype.hasobject:
+        raise pickle.UnpicklingError(f"numpy scalar of dtype {dtype!r}")
+    return scalar(dtype, *args)
+
+
+# What a pickled dict of numpy arrays (bvlc_alexnet.npy: Python 2's np.save of a dict, or
+# Python 3's) names: array reconstruction, dtypes, and nothing else. Dicts, lists, tuples,
+# strings, numbers and booleans are pickle opcodes of their own and need no class.
+_SAFE_GLOBALS = {
+    **{
+        (m, "_reconstruct"): _reconstruct
+        for m in ("numpy.core.multiarray", "numpy._core.multiarray")
+    },
+    **{(m, "scalar"): _scalar for m in ("numpy.core.multiarray", "numpy._core.multiarray")},
+    ("numpy", "ndarray"): np.ndarray,
+    ("numpy", "dtype"): np.dtype,
+    ("_codecs", "encode"): _latin1,
+    ("collections", "OrderedDict"): dict,
+}
+
+
+class _DataUnpickler(pickle.Unpickler):
+    def __init__(self, file, path: str):
+        super().__init__(file, encoding="latin1")  # Python 2 strings (the Caffe conversion's)
+        self._path = path
+
+    def find_class(self, module: str, name: str):
+        fn = _SAFE_GLOBALS.get((module, name))
+        if fn is None:
+            raise UnsafePickleError(
+                f"{self._path}: refused to load {module}.{name}: a weight pickle may hold only "
+                "numpy arrays and dtypes, dicts, lists, tuples, strings and numbers (nothing in "
+                "the file was run)"
+            )
+        return fn
+
+
+def load_data_pickle(path: str | os.PathLike) -> Any:
+    """Reads a pickle of plain data, or a ``.npy`` holding one (``np.save`` of a dict), without
+    running any code from it.
+
+    A restricted unpickler admits numpy arrays and dtypes, dicts, lists, tuples, strings and
+    numbers, and refuses any other class before it is looked up, so nothing in the file is
+    imported or called; Python 2 pickles are read with ``encoding="latin1"``. A ``.npy`` of a
+    non-object dtype is read by ``np.load(allow_pickle=False)``.
+
+    Returns:
+      The unpickled object (a ``.npy`` gives its 0-d object array; ``.item()`` is the dict).
+    Raises:
+      MissingArtifactError: no such file. UnsafePickleError: a refused class (named).
+      ArtifactError: a truncated or corrupt file.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise MissingArtifactError(f"{path}: file not found")
+    try:
+        with open(path, "rb") as f:
+            if f.read(6) == b"\x93NUMPY":
+                f.seek(0)
+                version = np.lib.format.read_magic(f)
+                if version == (1, 0):
+                    _, _, dtype = np.lib.format.read_array_header_1_0(f)
+                elif version == (2, 0):
+                    _, _, dtype = np.lib.format.read_array_header_2_0(f)
+                else:
+                    raise ArtifactError(f"{path}: .npy format version {version} not supported")
+                if not dtype.hasobject:
+                    f.seek(0)
+                    return np.load(f, allow_pickle=False)
+            else:
+                f.seek(0)
+            return _DataUnpickler(f, path).load()
+    except ArtifactError:
+        raise
+    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError) as e:
+        raise ArtifactError(f"{path}: not a readable pickle of arrays ({e})") from e
+
+
+# ---------------------------------------------------------------------------------------------
+# Folders a run writes into, and the one-line report of a failed write.
+
+
+class FolderError(OSError):
+    """A folder a run must write into that cannot be used (the message names it, one line)."""
+
+
+# errno values that mean "this folder cannot take the write", reported in one line.
+_STORAGE_ERRNOS = {errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EPERM, errno.EDQUOT}
+
+
+def ensure_writable_dir(path: str | os.PathLike, what: str = "workdir") -> Path:
+    """Creates ``path`` if needed and checks a file can be written there, before any work.
+
+    Raises:
+      FolderError: one line naming ``what`` and the folder: a part of the path is a file, the
+        folder cannot be created, or it is read-only or full.
+    """
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise FolderError(f"{what} {p}: exists and is a file, not a folder")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        parent = next((q for q in p.parents if q.exists() and not q.is_dir()), p)
+        raise FolderError(f"{what} {p}: {parent} is a file, not a folder") from None
+    except OSError as e:
+        raise FolderError(f"{what} {p}: cannot create the folder ({e.strerror})") from None
+    probe = p / f".write_test.{os.getpid()}"
+    try:
+        with open(probe, "wb") as f:
+            f.write(b"\0" * 4096)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        raise FolderError(f"{what} {p}: cannot write there ({e.strerror})") from None
+    finally:
+        with contextlib.suppress(OSError):
+            probe.unlink()
+    return p
+
+
+def storage_error(exc: BaseException) -> OSError | None:
+    """The ``OSError`` behind ``exc`` (itself or in its cause/context chain, e.g. inside an
+    orbax or tensorboard error) that says the disk is full, read-only or not ours; else None."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, FolderError) or (
+            isinstance(exc, OSError) and exc.errno in _STORAGE_ERRNOS
+        ):
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def describe_storage_error(err: OSError) -> str:
+    """One line for a storage error: the file or folder, and what the system said."""
+    if isinstance(err, FolderError) or err.errno is None:
+        return str(err)
+    where = err.filename or "a file"
+    return f"cannot write {where}: {err.strerror or os.strerror(err.errno)} (errno {err.errno})"

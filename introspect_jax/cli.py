@@ -14,17 +14,29 @@ Every script in ``experiments/`` takes the same flags, made here by :func:`make_
   ``make_forest.py`` and ``train_introspection.py``), ``builtin_actions`` and
   ``builtin_flow_store`` (``pretrain_flow.py``), ``flow_store[_demo]`` (``extract_flow.py``).
 
-:func:`setup` parses, joins the processes (before any JAX work), resolves the config and the
-run folder; a bad flag or config exits with a message naming it.
+:func:`setup` parses, joins the processes (before any JAX work), resolves and checks the config
+(every field's type and range, :func:`introspect_jax.configs.validate`) and checks that the run
+folder can be written; a bad flag, config value or folder exits with one line naming it.
+:func:`main_guard` runs a script's ``main``: a full disk, a read-only folder or a folder that is
+not ours, met at any point of the run (a checkpoint, a log, a cache), ends it with one line
+naming the file instead of a long traceback; what was written before is kept (every file is
+written under a temporary name and renamed, and resume starts from the last complete step).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 from collections.abc import Callable
-from typing import TypeVar
+from typing import Any, TypeVar
 
+from introspect_jax.artifacts import (
+    FolderError,
+    describe_storage_error,
+    ensure_writable_dir,
+    storage_error,
+)
 from introspect_jax.configs import PRESETS, Config, override
 from introspect_jax.runs import DATA_ROOT, default_workdir
 
@@ -133,15 +145,42 @@ def setup(
     argv: list[str] | None,
     cls: type[C],
     preset_fn: Callable[[str], C],
-    experiment: str,
+    experiment: str | None,
 ) -> tuple[argparse.Namespace, C, str]:
     """Parses ``argv``, joins the processes, resolves the config and the run folder.
 
     Returns:
       ``(args, cfg, workdir)``; ``workdir`` is ``--workdir`` or
-      :func:`default_workdir(experiment, preset) <default_workdir>`.
+      :func:`default_workdir(experiment, preset) <default_workdir>` (checked to be writable),
+      or ``""`` when ``experiment`` is None and no ``--workdir`` was given (the script picks
+      its own default).
     """
     args = parser.parse_args(argv)
     init_distributed(args)  # several processes: before any JAX work
     cfg = resolve_config(args, cls, preset_fn)
-    return args, cfg, args.workdir or default_workdir(experiment, args.preset)
+    workdir = args.workdir or (default_workdir(experiment, args.preset) if experiment else "")
+    try:
+        if workdir:
+            ensure_writable_dir(workdir, "--workdir")
+    except FolderError as e:
+        raise SystemExit(f"error: {e}") from None
+    return args, cfg, workdir
+
+
+def main_guard(main: Callable[[], Any]) -> int:
+    """Runs a script's ``main()`` and returns its exit status (``main``'s int, else 0).
+
+    A full disk, a read-only folder or a permission error anywhere in the run (found in the
+    exception's cause chain, e.g. inside an orbax error) is printed as one line on stderr,
+    ``error: cannot write <file>: No space left on device (errno 28)``, and gives status 1;
+    every other error propagates with its traceback.
+    """
+    try:
+        result = main()
+    except Exception as e:
+        err = storage_error(e)
+        if err is None:
+            raise
+        print(f"error: {describe_storage_error(err)}", file=sys.stderr)
+        return 1
+    return result if isinstance(result, int) and not isinstance(result, bool) else 0

@@ -6,6 +6,18 @@ comment saying what they mean and in which unit. A config is turned into JSON wi
 with :meth:`Config.from_json`, which rejects unknown keys with a clear error so that a typo in a
 hand-edited file does not pass silently.
 
+Every config checks itself when it is built (:class:`Config` runs the checks before a
+subclass's own ``__post_init__``), so a bad value stops a run before any work starts, with the
+field named:
+
+* **type**: each field against its annotation: ``int`` (not ``bool``, not ``2.5``), ``float``
+  (an ``int`` is accepted; NaN is not), ``bool``, ``str``, ``Literal``, ``X | None``,
+  ``tuple[X, ...]`` / ``tuple[X, Y]`` element by element, nested configs, mappings;
+* **range**: a class's ``RANGES`` maps field names to a range, ``">= 1"``, ``"> 0"``,
+  ``"<= 1"``, ``"[0, 1]"``, ``"(0, 1]"`` ... (applied to every element of a tuple field; a
+  ``None`` value is not checked). :class:`ConfigError` (a ``ValueError``) names
+  ``Class.field``, the value and what was expected.
+
 Presets follow big_vision's ``get_config(runlocal)`` idea: ``smoke`` is tiny (tests, seconds),
 ``demo`` runs on a laptop CPU in minutes, ``paper`` is the size of the paper (GPU).
 """
@@ -13,11 +25,14 @@ Presets follow big_vision's ``get_config(runlocal)`` idea: ``smoke`` is tiny (te
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import math
+import re
 import types
 import typing
 from collections.abc import Mapping
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 C = TypeVar("C", bound="Config")
 
@@ -45,13 +60,143 @@ def _from_value(tp: Any, value: Any, where: str) -> Any:
         return tuple(value)
     if origin in (dict, Mapping):
         return dict(value)
-    if tp is float and isinstance(value, int):
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     return value
 
 
+class ConfigError(ValueError):
+    """A config value of the wrong type or out of its range (the message names the field)."""
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _type_ok(tp: Any, value: Any) -> bool:
+    """Whether ``value`` fits the annotation ``tp`` (unknown annotations accept anything)."""
+    origin = typing.get_origin(tp)
+    if tp is Any or tp is typing.Any:
+        return True
+    if origin in (typing.Union, types.UnionType):
+        return any(_type_ok(a, value) for a in typing.get_args(tp))
+    if tp is type(None):
+        return value is None
+    if origin is typing.Literal:
+        return value in typing.get_args(tp)
+    if origin is tuple or tp is tuple:
+        if not isinstance(value, tuple):
+            return False
+        args = typing.get_args(tp)
+        if not args:
+            return True
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_type_ok(args[0], v) for v in value)
+        return len(args) == len(value) and all(map(_type_ok, args, value))
+    if origin in (dict, Mapping) or tp in (dict, Mapping):
+        return isinstance(value, Mapping)
+    if tp is bool:
+        return isinstance(value, bool)
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if tp is float:
+        return (
+            isinstance(value, int | float)
+            and not isinstance(value, bool)
+            and not (isinstance(value, float) and math.isnan(value))
+        )
+    if tp is str:
+        return isinstance(value, str)
+    if isinstance(tp, type):
+        return isinstance(value, tp)
+    return True
+
+
+_RANGE = re.compile(r"^\s*(?:(>=|>|<=|<)\s*(\S+)|([\[(])\s*([^,]+),\s*([^\])]+)([\])]))\s*$")
+
+
+@functools.cache
+def _parse_range(spec: str) -> tuple[float, bool, float, bool]:
+    """``">= 1"``, ``"(0, 1]"`` ... -> (low, low inclusive, high, high inclusive)."""
+    m = _RANGE.match(spec)
+    if not m:
+        raise ValueError(f"bad range spec {spec!r}")
+    op, bound, lb, lo, hi, rb = m.groups()
+    if op:
+        b = float(bound)
+        return {
+            ">=": (b, True, math.inf, True),
+            ">": (b, False, math.inf, True),
+            "<=": (-math.inf, True, b, True),
+            "<": (-math.inf, True, b, False),
+        }[op]
+    return float(lo), lb == "[", float(hi), rb == "]"
+
+
+def _in_range(value: Any, spec: str) -> bool:
+    if value is None:
+        return True
+    if isinstance(value, tuple):
+        return all(_in_range(v, spec) for v in value)
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return True  # the type check speaks for non-numbers
+    lo, lo_in, hi, hi_in = _parse_range(spec)
+    return (value >= lo if lo_in else value > lo) and (value <= hi if hi_in else value < hi)
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def validate(cfg: Config) -> None:
+    """Checks every field of ``cfg`` against its annotation and its ``RANGES`` entry.
+
+    Raises:
+      ConfigError: naming ``Class.field``, the value and the type or range expected.
+    """
+    cls = type(cfg)
+    hints = _hints(cls)
+    ranges = cls.RANGES
+    for f in dataclasses.fields(cfg):  # type: ignore[arg-type]
+        value = getattr(cfg, f.name)
+        tp = hints.get(f.name, Any)
+        if not _type_ok(tp, value):
+            raise ConfigError(
+                f"{cls.__name__}.{f.name}: expected {_type_name(tp)}, got {value!r} "
+                f"({type(value).__name__})"
+            )
+        spec = ranges.get(f.name)
+        if spec is not None and not _in_range(value, spec):
+            raise ConfigError(f"{cls.__name__}.{f.name}: must be {spec.strip()}, got {value!r}")
+    unknown = set(ranges) - {f.name for f in dataclasses.fields(cfg)}  # type: ignore[arg-type]
+    if unknown:
+        raise TypeError(f"{cls.__name__}.RANGES names no field: {sorted(unknown)}")
+
+
 class Config:
-    """Mixin for frozen dataclass configs: JSON round trip and keyword replace."""
+    """Mixin for frozen dataclass configs: checked fields, JSON round trip, keyword replace.
+
+    ``RANGES`` (a class attribute) maps field names to range specs checked with the types when
+    an instance is built (:func:`validate`), before the class's own ``__post_init__``.
+    """
+
+    RANGES: ClassVar[Mapping[str, str]] = {}
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        own = cls.__dict__.get("__post_init__")
+        if own is not None:  # run the checks first, then the subclass's own
+
+            @functools.wraps(own)
+            def __post_init__(self) -> None:
+                validate(self)
+                own(self)
+
+            cls.__post_init__ = __post_init__  # type: ignore[method-assign]
 
     def replace(self: C, **changes: Any) -> C:
         """Returns a copy with ``changes`` applied (``dataclasses.replace``)."""
@@ -110,7 +255,10 @@ def override(cfg: C, assignments: list[str] | tuple[str, ...]) -> C:
             value = json.loads(raw)
         except json.JSONDecodeError:
             value = raw
-        cfg = _set_path(cfg, key.split("."), value, key)
+        try:
+            cfg = _set_path(cfg, key.split("."), value, key)
+        except ConfigError as e:
+            raise ConfigError(f"--set {item}: {e}") from None
     return cfg
 
 

@@ -117,7 +117,8 @@ def _hmdb_fixture(tmp_path):
 
 def test_hmdb51_tags_and_alphabetical_classes(tmp_path):
     d = _hmdb_fixture(tmp_path)
-    train, test, names = load_hmdb51_split(d, 2)
+    # Three of HMDB-51's class names: a subset, so the count is given (51 by default).
+    train, test, names = load_hmdb51_split(d, 2, num_classes=3)
     assert names == ["brush_hair", "kick_ball", "wave"]
     assert train == [
         ("brush_hair/brush_hair_a_2.avi", 0),
@@ -136,10 +137,10 @@ def test_hmdb51_malformed(tmp_path):
     d = _hmdb_fixture(tmp_path)
     _crlf(d / "wave_test_split1.txt", ["wave_a.avi 1", "wave_b.avi 7"])
     with pytest.raises(SplitFileError, match=r"wave_test_split1.txt:2: tag '7'"):
-        load_hmdb51_split(d, 1)
+        load_hmdb51_split(d, 1, num_classes=3)
     _crlf(d / "wave_test_split1.txt", ["wave_a.avi"])
     with pytest.raises(SplitFileError, match=r"wave_test_split1.txt:1: expected"):
-        load_hmdb51_split(d, 1)
+        load_hmdb51_split(d, 1, num_classes=3)
     with pytest.raises(SplitFileError, match="no '\\*_test_split1.txt' files"):
         load_hmdb51_split(tmp_path, 1)
     with pytest.raises(SplitFileError, match="not found"):

@@ -248,9 +248,16 @@ def test_tum_reader(tmp_path):
         np.testing.assert_allclose(seq.poses[i, :3, :3], sl([t]).as_matrix()[0], atol=1e-6)
         p_ref = [np.interp(t, gt_t, np.round(pos[:, k], 4)) for k in range(3)]
         np.testing.assert_allclose(seq.poses[i, :3, 3], p_ref, atol=1e-6)
-    # a colour frame without depth within max_dt gets None
-    seq2 = F.TumSequence(root, max_dt=0.001)
-    assert seq2.depth(0) is None
+    # a window no depth frame falls in (all 5 ms off): the clocks disagree, loud
+    with pytest.raises(ValueError, match=r"depth\.txt: no depth frame lies within max_dt"):
+        F.TumSequence(root, max_dt=0.001)
+    # a colour frame without depth within max_dt gets None (the others keep theirs)
+    d = (root / "depth.txt").read_text().splitlines()
+    t, name = d[3].split()
+    d[3] = f"{float(t) - 0.035:.6f} {name}"  # frame 0's depth 30 ms before it
+    (root / "depth.txt").write_text("\n".join(d) + "\n")
+    seq2 = F.TumSequence(root)
+    assert seq2.depth(0) is None and seq2.depth(1) is not None
 
 
 def test_tum_reader_errors(tmp_path):

@@ -20,7 +20,10 @@ UCF splits follow the official group scheme: 25 groups, split k tests on groups
 tagged 1 (train), 30 % tagged 2 (test), chosen by a seeded permutation per split.
 
 Writing is resumable: a clip is written to a temporary name and renamed, existing clips are
-kept, and ``builtin_actions.json`` (the generator parameters) is written last.
+kept, and ``builtin_actions.json`` (the generator parameters) is written last. Clips kept from
+an unfinished run are reused only when that run had the same config (recorded in
+``builtin_actions.json.writing`` when writing starts); a finished dataset with another config
+is an error naming both.
 """
 
 from __future__ import annotations
@@ -28,7 +31,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
+import sys
 from pathlib import Path
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -54,6 +60,18 @@ MARKER = "builtin_actions.json"
 @dataclasses.dataclass(frozen=True)
 class BuiltinActionsConfig(Config):
     """Size of the built-in action dataset."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "frames": ">= 2",
+        "width": ">= 16",
+        "height": ">= 16",
+        "fps": "> 0",
+        "ucf_groups": ">= 1",
+        "ucf_clips_per_group": ">= 1",
+        "hmdb_clips_per_class": ">= 1",
+        "object_radius": "> 0",
+        "camera_drift": ">= 0",
+    }
 
     frames: int = 24  # frames per clip
     width: int = 160  # pixels (the real UCF-101 is 320x240)
@@ -204,6 +222,14 @@ def write_builtin_actions(
                 "use another folder or the same config"
             )
         return paths
+    # Clips kept from a killed run are reused only if that run had this config.
+    writing = root / (MARKER + ".writing")
+    if writing.exists() and writing.read_text() != json.dumps(cfg.to_dict(), sort_keys=True):
+        print(f"{root}: clips of an unfinished run with another config; rewriting", file=sys.stderr)
+        for folder in (paths["ucf101_videos"], paths["hmdb51_videos"]):
+            shutil.rmtree(folder, ignore_errors=True)
+    root.mkdir(parents=True, exist_ok=True)
+    writing.write_text(json.dumps(cfg.to_dict(), sort_keys=True))
     jobs = []
     ucf_entries: dict[int, list[str]] = {}
     for ci, name in enumerate(UCF_CLASSES):

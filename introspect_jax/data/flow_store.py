@@ -6,8 +6,13 @@ no JAX in the workers), computes the flow of consecutive frames in fixed-size de
 of the flow store (:mod:`introspect_jax.flow.codec`): ``<out>/<relative path without
 extension>/flow_x_00001.jpg ...`` and a completion marker written last.
 
-Resume: a video whose folder holds a valid marker is skipped; a folder without one (the run was
-killed while writing it) is emptied and redone. A video that cannot be decoded (or has fewer
+Resume: a video whose folder holds a valid marker made from the same input with the same
+settings is skipped; a folder without one (the run was killed while writing it) is emptied and
+redone. The marker records the input's identity (a video: its size and a SHA-256 of its first
+and last MiB; a sequence: :func:`~introspect_jax.data.sequence.sequence_identity`) and the
+extraction settings; a folder made from other data under the same name, or with other settings
+(``workers`` and ``batch_size`` aside, which do not change the flow), is reported in one line and
+redone, never reused. A video that cannot be decoded (or has fewer
 than 2 frames) is reported by name and the others go on; the failures are printed at the end
 and written to ``<out>/failures.json`` (an empty list when none).
 
@@ -23,6 +28,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
+import hashlib
 import json
 import multiprocessing
 import os
@@ -30,12 +36,13 @@ import sys
 import time
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from introspect_jax.configs import Config
-from introspect_jax.data.sequence import InMemorySequence, Sequence
+from introspect_jax.data.sequence import InMemorySequence, Sequence, sequence_identity
 from introspect_jax.data.video import VIDEO_EXTENSIONS, VideoError, list_videos, read_video
 from introspect_jax.flow import codec
 from introspect_jax.flow.compute import METHODS, compute_flow
@@ -48,6 +55,15 @@ FAILURES_FILE = "failures.json"
 @dataclasses.dataclass(frozen=True)
 class ExtractConfig(Config):
     """What the extractor computes and how it stores it."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "bound": "> 0",
+        "quality": "[0, 100]",
+        "batch_size": ">= 1",
+        "workers": ">= 0",
+        "max_frames": ">= 2",
+        "size": ">= 1",
+    }
 
     # Flow method: "tvl1" (ours, JAX), "dis" or "farneback" (OpenCV).
     method: str = "tvl1"
@@ -102,6 +118,50 @@ class _Source:
     key: str  # relative output folder, posix style
     path: Path | None = None  # a video file
     seq: Sequence | None = None  # or an in-memory / on-disk sequence
+
+    def identity(self) -> str:
+        return sequence_identity(self.seq) if self.seq is not None else video_identity(self.path)
+
+
+def video_identity(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """A video file's identity: SHA-256 (16 hex digits) of its size and its first and last
+    ``chunk`` bytes (content, not name or time: a copy keeps it, a re-encode changes it).
+    A missing file gives ``"missing"`` (its decoding then fails and is reported)."""
+    try:
+        size = os.path.getsize(path)
+        with open(path, "rb") as f:
+            head = f.read(chunk)
+            f.seek(max(0, size - chunk))
+            tail = f.read(chunk)
+    except OSError:
+        return "missing"
+    return hashlib.sha256(str(size).encode() + b";" + head + b";" + tail).hexdigest()[:16]
+
+
+# Settings that change how the flow is computed, not what it is.
+_NOT_CONTENT = ("workers", "batch_size")
+
+
+def _content_settings(config: ExtractConfig) -> dict:
+    d = json.loads(json.dumps(config.to_dict()))
+    return {k: v for k, v in d.items() if k not in _NOT_CONTENT}
+
+
+def _stale(folder: Path, src: _Source, source_id: str, config: ExtractConfig) -> str | None:
+    """None when ``folder`` holds ``src``'s flow made with ``config``; else why not ("" for a
+    folder that is simply missing or unfinished)."""
+    try:
+        meta = codec.read_marker(folder)
+    except codec.FlowStoreError:
+        return ""
+    if meta.get("source_id") != source_id:
+        return f"made from other data (identity {meta.get('source_id')} -> {source_id})"
+    old = {k: v for k, v in (meta.get("config") or {}).items() if k not in _NOT_CONTENT}
+    new = _content_settings(config)
+    if old != new:
+        keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        return f"made with other settings ({', '.join(keys)})"
+    return None
 
 
 def _sources(
@@ -202,7 +262,9 @@ def _decoded(
         pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _write_video_flows(frames: np.ndarray, folder: Path, src: _Source, config: ExtractConfig):
+def _write_video_flows(
+    frames: np.ndarray, folder: Path, src: _Source, source_id: str, config: ExtractConfig
+):
     if frames.ndim != 3 or len(frames) < 2:
         raise ValueError(f"{src.path or src.key}: needs at least 2 frames, got {len(frames)}")
     codec.begin_video(folder)
@@ -229,6 +291,7 @@ def _write_video_flows(frames: np.ndarray, folder: Path, src: _Source, config: E
         fmt=config.fmt,
         method=config.method,
         source=str(src.path) if src.path is not None else src.key,
+        source_id=source_id,
         config=config.to_dict(),
     )
 
@@ -264,11 +327,16 @@ def extract_flow_store(
     report = ExtractReport(out_dir=out_dir)
     sources = _sources(source)
     todo = []
+    ids = {}
     for src in sources:
-        if codec.is_complete(out_dir / src.key):
+        ids[src.key] = src.identity()
+        why = _stale(out_dir / src.key, src, ids[src.key], config)
+        if why is None:
             report.skipped.append(src.key)
-        else:
-            todo.append(src)
+            continue
+        if why and parallel.is_main_process():
+            print(f"flow store {out_dir / src.key}: {why}; recomputing", file=sys.stderr)
+        todo.append(src)
     parallel.barrier("flow store: scanned")  # every process splits the same list
     mine = parallel.process_share(todo)
     bar = tqdm(  # in several processes: process 0's share
@@ -283,7 +351,7 @@ def extract_flow_store(
     for src, frames, err in _decoded(mine, config):
         if err is None:
             try:
-                _write_video_flows(frames, out_dir / src.key, src, config)
+                _write_video_flows(frames, out_dir / src.key, src, ids[src.key], config)
             except Exception as e:  # noqa: BLE001 - reported per video
                 err = e
         if err is not None:

@@ -9,6 +9,7 @@ camera frame x right, y down, z forward; ``K`` float64 (3, 3) pinhole intrinsics
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
@@ -101,3 +102,36 @@ class InMemorySequence:
     def stereo_depth(self, i: int) -> np.ndarray | None:
         d = self._get(self.stereo_depths, self._check(i))
         return None if d is None else np.asarray(d, np.float32)
+
+
+def sequence_identity(seq: Sequence) -> str:
+    """A content hash of a sequence: what every cache made from it is keyed by.
+
+    SHA-256 (first 16 hex digits) of the frame count, image size, ``K``, fps, baseline,
+    timestamps and poses, and of the pixels of three frames (first, middle, last: colour,
+    exact depth and stereo depth where present). Two sequences with the same name but other
+    data (another seed, other camera effects or stereo settings, other poses) get different
+    identities; the name itself is not part of it. Cost: three frames read.
+    """
+    h = hashlib.sha256()
+
+    def add(tag: str, value) -> None:
+        arr = np.ascontiguousarray(np.asarray(value))
+        h.update(f"{tag}:{arr.dtype.str}:{arr.shape};".encode())
+        h.update(arr.tobytes())
+
+    n = len(seq)
+    add("n", np.int64(n))
+    add("size", np.asarray(seq.image_size, np.int64))
+    add("K", np.asarray(seq.K, np.float64))
+    add("fps", np.float64(seq.fps))
+    add("baseline", np.float64(np.nan if seq.baseline is None else seq.baseline))
+    add("t", np.asarray(seq.timestamps, np.float64))
+    add("T", np.asarray(seq.poses, np.float64))
+    for i in sorted({0, n // 2, n - 1}) if n else ():
+        add(f"rgb{i}", np.asarray(seq.rgb(i), np.float32))
+        for kind in ("depth", "stereo_depth"):
+            d = getattr(seq, kind)(i)
+            if d is not None:
+                add(f"{kind}{i}", np.asarray(d, np.float32))
+    return h.hexdigest()[:16]

@@ -1,6 +1,10 @@
-"""What the UCF-101 and HMDB-51 split readers share: line reading, errors, video lookup.
+"""What the UCF-101 and HMDB-51 split readers share: line reading, errors, video lookup, the
+train/test overlap check.
 
-See ``introspect_jax.data.ucf101`` and ``introspect_jax.data.hmdb51`` for the formats.
+See ``introspect_jax.data.ucf101`` and ``introspect_jax.data.hmdb51`` for the formats. Both
+readers raise :class:`SplitFileError` naming the file and line; among the checks is
+:func:`check_disjoint`: a video listed in both the train and the test list of a split (paths
+compared case-insensitively, as they are resolved on disk) names the video and both places.
 """
 
 from __future__ import annotations
@@ -9,6 +13,7 @@ import os
 import warnings
 
 Entry = tuple[str, int]
+Source = tuple[str, str, int]  # (relative video path, split file, line number)
 
 
 class SplitFileError(ValueError):
@@ -32,6 +37,25 @@ def read_lines(path: str) -> list[tuple[int, str]]:
     if not out:
         raise SplitFileError(f"{path}: the file is empty")
     return out
+
+
+def check_disjoint(train: list[Source], test: list[Source], what: str) -> None:
+    """Raises :class:`SplitFileError` when a video is in both ``train`` and ``test``.
+
+    Args:
+      train, test: ``(video, file, line)`` of each list entry.
+      what: the split to name in the error, e.g. ``"UCF-101 split 1"``.
+    """
+    first = {}
+    for rel, path, ln in train:
+        first.setdefault(rel.replace("\\", "/").lower(), (path, ln))
+    for rel, path, ln in test:
+        hit = first.get(rel.replace("\\", "/").lower())
+        if hit is not None:
+            raise SplitFileError(
+                f"{what}: video {rel!r} is in both the train list ({hit[0]}:{hit[1]}) and the "
+                f"test list ({path}:{ln})"
+            )
 
 
 def check_split(split: int) -> int:

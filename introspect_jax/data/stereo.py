@@ -7,6 +7,7 @@ camera (right camera at ``+baseline`` along the left camera's x axis, same K).
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -17,6 +18,15 @@ from introspect_jax.configs import Config
 @dataclasses.dataclass(frozen=True)
 class StereoConfig(Config):
     """``cv2.StereoSGBM`` parameters (P1/P2 follow OpenCV's recommendation for 3 channels)."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "num_disparities": ">= 16",
+        "block_size": ">= 1",
+        "uniqueness_ratio": ">= 0",
+        "speckle_window": ">= 0",
+        "speckle_range": ">= 0",
+        "min_disparity_px": ">= 0",
+    }
 
     # Disparity search range, pixels (multiple of 16); None: 16 * max(2, round(width / 80)).
     num_disparities: int | None = None

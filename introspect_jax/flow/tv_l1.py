@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -48,6 +49,18 @@ class TVL1Config(Config):
     320x240, fail on large motions; a halving pyramid with fewer, converged iterations is both
     faster and more accurate there.
     """
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "tau": "> 0",
+        "lambda_": "> 0",
+        "theta": "> 0",
+        "nscales": ">= 1",
+        "warps": ">= 1",
+        "epsilon": ">= 0",
+        "iterations": ">= 1",
+        "scale_step": "(0, 1)",
+        "min_size": ">= 2",
+    }
 
     # Time step of the dual update; the scheme is stable for tau <= 0.25.
     tau: float = 0.25

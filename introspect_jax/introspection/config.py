@@ -7,6 +7,7 @@ run's ``introspector.json`` (:mod:`introspect_jax.introspection.online`).
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 from introspect_jax.configs import Config
 from introspect_jax.introspection.dataset import IntrospectionDataConfig
@@ -21,6 +22,18 @@ MODES = ("two_stage", "joint")
 @dataclasses.dataclass(frozen=True)
 class IntrospectionConfig(Config):
     """A whole introspection run. ``model.num_classes`` is set to systems x bins."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "failure_classes": ">= 2",
+        "C": "> 0",
+        "epsilon": ">= 0",
+        "hinge_weight": ">= 0",
+        "threshold": "[0, 1]",
+        "efr_points": ">= 2",
+        "workers": ">= 0",
+        "prefetch": ">= 0",
+        "eval_batch": ">= 1",
+    }
 
     data: IntrospectionDataConfig = IntrospectionDataConfig()
     model: TwoStackConfig = TwoStackConfig()

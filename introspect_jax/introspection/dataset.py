@@ -12,6 +12,14 @@ per-frame records, cached as ``<cache>/targets/<system>/<sequence>.npz``:
 * ``confidence``: the perception's own mean per-pixel inverse-depth variance (the baseline);
 * the two label sets, and the estimator's seconds per frame.
 
+Every target file records what it was made from: the estimator's settings, the sequences it
+was fitted on, and the identity of the data (:func:`introspect_jax.data.sequence.
+sequence_identity`, a content hash of the sequence's poses, calibration and frames, of the
+estimator's training sequences too). A file whose record differs from the current run's (the
+same sequence name, other data or settings) is reported in one line and recomputed, never
+reused; a fitted estimator is cached in a folder named by its training sequences and their
+identities, so other data means a new fit.
+
 The learned estimators (depth CNN, patch regression) are fitted on training sequences only.
 Their training-sequence targets are **cross-fitted** (``crossfit_folds``): the training
 sequences are cut into folds, and each fold's targets come from an estimator fitted on the
@@ -30,18 +38,20 @@ the target depends on where obstacles are in the whole frame.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
 from introspect_jax.configs import Config
 from introspect_jax.data.flow_store import ExtractConfig, extract_flow_store
+from introspect_jax.data.sequence import sequence_identity
 from introspect_jax.flow import codec
 from introspect_jax.geometry.depth import safe_inverse
 from introspect_jax.image import resize_area
@@ -60,6 +70,14 @@ TARGET_KEYS = ("failure", "error", "confidence", "labels", "labels_stereo", "pix
 @dataclasses.dataclass(frozen=True)
 class IntrospectionDataConfig(Config):
     """How sequences become introspection examples."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "flow_size": ">= 8",
+        "flow_length": ">= 1",
+        "image_size": ">= 1",
+        "min_pixels": ">= 1",
+        "crossfit_folds": ">= 1",
+    }
 
     # Perception systems, each with its own targets (subset of SYSTEMS, in that order).
     systems: tuple[str, ...] = SYSTEMS
@@ -245,6 +263,14 @@ def build_targets(
     train_names = [s.name for s in train]
     plans = {s: _target_plan(s, train_names, list(seqs), cfg) for s in cfg.systems}
     settings = {s: _target_settings(s, cfg) for s in cfg.systems}
+    ids = {n: sequence_identity(s) for n, s in seqs.items()}  # the data, not just its name
+
+    def identity(system, fit_on, name):  # what a target file depends on
+        fit_ids = None if fit_on is None else [ids[m] for m in fit_on]
+        return dict(
+            settings=settings[system], fitted_on=fit_on, fit_ids=fit_ids, sequence_id=ids[name]
+        )
+
     # The missing files, (system, fitted on, sequence): the same list in every process.
     todo = []
     for system, plan in plans.items():
@@ -252,7 +278,7 @@ def build_targets(
             todo += [
                 (system, fit_on, n)
                 for n in targets_for
-                if not _cached(_target_file(cache, system, n), settings[system], fit_on)
+                if not _cached(_target_file(cache, system, n), identity(system, fit_on, n))
             ]
     parallel.barrier("targets: scanned")  # nobody writes before every process has looked
     fits = []
@@ -260,7 +286,7 @@ def build_targets(
         if fit_on is not None and (system, fit_on) not in fits:
             fits.append((system, fit_on))
     for system, fit_on in parallel.process_share(fits):
-        _estimator(system, cfg, fit_on, seqs, cache, progress=progress)  # fitted and saved
+        _estimator(system, cfg, fit_on, seqs, ids, cache, progress=progress)  # fitted, saved
     parallel.barrier("targets: estimators")
     stereo: dict[str, np.ndarray] = {}
     current, est = None, None
@@ -270,7 +296,7 @@ def build_targets(
         if current != (system, fit_on):
             est = None  # the previous estimator goes first
             current = (system, fit_on)
-            est = _estimator(system, cfg, fit_on, seqs, cache, progress=progress)
+            est = _estimator(system, cfg, fit_on, seqs, ids, cache, progress=progress)
         seq = seqs[name]
         res = est.run(seq, progress=False)
         if name not in stereo:
@@ -279,9 +305,8 @@ def build_targets(
         meta = {
             "system": system,
             "sequence": name,
-            "fitted_on": fit_on,
             "seconds_per_frame": res.seconds_per_frame,
-            "settings": settings[system],
+            **identity(system, fit_on, name),
         }
         _save_targets(_target_file(cache, system, name), t, meta)
     parallel.barrier("targets: written")
@@ -315,22 +340,39 @@ def _target_settings(system: str, cfg: IntrospectionDataConfig) -> dict[str, Any
     )
 
 
-def _cached(path: Path, settings: dict, fit_on) -> bool:
+def _cached(path: Path, want: dict[str, Any]) -> bool:
+    """Whether the target file ``path`` holds what ``want`` says (settings, the estimator's
+    training sequences and the identities of all the data); a file made from other data or
+    settings is reported in one line and redone."""
     if not path.is_file():
         return False
     try:
         _, meta = load_targets(path)
     except ValueError:
         return False  # unreadable (killed while writing): redo
-    return meta.get("settings") == settings and meta.get("fitted_on") == fit_on
+    differs = [k for k in want if meta.get(k) != want[k]]
+    if differs:
+        old = {k: meta.get(k) for k in differs if k != "settings"}
+        new = {k: want[k] for k in differs if k != "settings"}
+        print(
+            f"targets: {path} was made from other {' and '.join(differs)} "
+            f"({old or 'settings'} -> {new or 'settings'}); recomputing",
+            file=sys.stderr,
+        )
+    return not differs
 
 
-def _estimator(system, cfg, fit_on, seqs, cache: Path, *, progress: bool):
-    """The perception system, fitted on ``fit_on`` (cached under ``estimators/``)."""
+def _estimator(system, cfg, fit_on, seqs, ids, cache: Path, *, progress: bool):
+    """The perception system, fitted on ``fit_on`` (cached under ``estimators/``, in a folder
+    named by the training sequences and keyed by their identities)."""
     if system == "vo":
         return make_perception("vo", config=cfg.vo)
     est = make_perception(system, config=getattr(cfg, system))
-    key = "all" if fit_on is None else "fit_" + "_".join(sorted(fit_on))[:120]
+    if fit_on is None:
+        key = "all"
+    else:
+        digest = hashlib.sha256(" ".join(ids[n] for n in sorted(fit_on)).encode()).hexdigest()
+        key = "fit_" + "_".join(sorted(fit_on))[:120] + "_" + digest[:12]
     folder = cache / "estimators" / system / key
     if (folder / "params.msgpack").is_file():
         try:

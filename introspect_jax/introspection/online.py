@@ -25,11 +25,13 @@ use inside one's own loop.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -92,6 +94,64 @@ def read_introspector_config(run_dir: str | os.PathLike) -> IntrospectionConfig:
         raise ArtifactError(f"{mfile}: not an introspection config ({e})") from e
 
 
+@functools.lru_cache(maxsize=8)
+def _net_shapes(model_cfg) -> Any:
+    """The two-stack network's parameter tree for ``model_cfg`` (a
+    :class:`~introspect_jax.models.alexnet.TwoStackConfig`) as ``jax.ShapeDtypeStruct`` leaves,
+    by ``jax.eval_shape`` of its init (nothing is computed)."""
+    S, L = model_cfg.image_size, model_cfg.flow_length
+    model = TwoStackAlexNet(model_cfg)
+    frame = jax.ShapeDtypeStruct((1, S, S, 3), jnp.float32)
+    flow = jax.ShapeDtypeStruct((1, S, S, 2 * L), jnp.float32)
+    return jax.eval_shape(
+        lambda k, x, f: model.init(k, x, f)["params"], jax.random.key(0), frame, flow
+    )
+
+
+def _tree_differences(saved: Any, expected: Any, path: str) -> list[str]:
+    """``"path: saved ..., expected ..."`` for every leaf (in the expected tree's order) where
+    the saved nested dict of arrays differs in structure or shape from ``expected``."""
+    if isinstance(expected, Mapping):
+        if not isinstance(saved, Mapping):
+            return [f"{path}: saved a {type(saved).__name__}, expected a dict"]
+        out = []
+        for k, v in expected.items():
+            sub = f"{path}/{k}"
+            out += _tree_differences(saved[k], v, sub) if k in saved else [f"{sub}: missing"]
+        out += [f"{path}/{k}: not in the model" for k in saved if k not in expected]
+        return out
+    got = tuple(np.shape(saved))
+    want = tuple(expected.shape)
+    return [] if got == want else [f"{path}: saved {got}, expected {want}"]
+
+
+def _check_shapes(pfile: Path, net: Any, regressors: Mapping, cfg: IntrospectionConfig) -> None:
+    """Raises ArtifactError (naming ``pfile`` and the first differing leaves) when the saved
+    network or regressors do not have the shapes that ``cfg`` builds."""
+    diffs = _tree_differences(net, _net_shapes(cfg.model), "net")
+    d = cfg.model.feature_dim
+    for s in cfg.data.systems:
+        r = regressors[s]
+        want = {"params/w": (d,), "params/b": (), "mean": (d,), "scale": (d,), "tail": ()}
+        got = {"params/w": r.params["w"], "params/b": r.params["b"], "mean": r.mean}
+        got.update(scale=r.scale, tail=r.tail)
+        for k, shape in want.items():
+            if tuple(got[k].shape) != shape:
+                diffs.append(f"regressors/{s}/{k}: saved {tuple(got[k].shape)}, expected {shape}")
+        if r.knots.ndim != 1 or r.knots.shape != r.levels.shape:
+            diffs.append(
+                f"regressors/{s}/knots, levels: saved {r.knots.shape} and {r.levels.shape}, "
+                "expected two equal (K,)"
+            )
+    if diffs:
+        more = f" and {len(diffs) - 3} more" if len(diffs) > 3 else ""
+        raise ArtifactError(
+            f"{pfile}: the parameters do not fit the config in {pfile.parent / INTROSPECTOR_META} "
+            f"(input {cfg.model.image_size}, flow_length {cfg.model.flow_length}, feature_dim "
+            f"{d}): {'; '.join(diffs[:3])}{more}; were the two files written by different runs?"
+        )
+
+
 class Introspector:
     """Streaming failure scores from a trained run (see the module docstring).
 
@@ -137,7 +197,10 @@ class Introspector:
 
         Raises:
           MissingArtifactError (a ``FileNotFoundError``): a file is missing (named).
-          ArtifactError: unreadable files, or no regressor for a system of the run.
+          ArtifactError: unreadable files, no regressor for a system of the run, or saved
+            parameters whose tree or shapes differ from what the json's config builds (the
+            network's by ``jax.eval_shape`` of its init, each regressor's ``(feature_dim,)``);
+            the message names the file and the first differing leaves.
         """
         cfg = read_introspector_config(run_dir)
         blob, _, pfile = load_artifact(
@@ -154,6 +217,7 @@ class Introspector:
         missing = [s for s in cfg.data.systems if s not in regs]
         if missing:
             raise ArtifactError(f"{pfile}: no regressor for {missing}")
+        _check_shapes(Path(pfile), net, regs, cfg)
         return cls(net, regs, cfg, **kwargs)
 
     # -- the pure step ------------------------------------------------------------------------

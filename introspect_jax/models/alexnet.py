@@ -36,7 +36,7 @@ import dataclasses
 import functools
 import math
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import flax.linen as nn
 import jax
@@ -96,6 +96,8 @@ def layout_specs(layout: str) -> tuple[_ConvSpec, ...]:
 class StackConfig(Config):
     """One AlexNet stack (conv1-5, fc6, fc7)."""
 
+    RANGES: ClassVar[dict[str, str]] = {"width": "> 0", "fc_dim": ">= 1", "dropout": "[0, 1)"}
+
     layout: str = "caffe"  # "caffe" (LRN, grouped conv2/4/5) or "torchvision"
     width: float = 1.0  # multiplier on every conv's channel count (tests use ~1/8)
     fc_dim: int = 4096  # width of fc6 and fc7
@@ -107,6 +109,14 @@ class StackConfig(Config):
 @dataclasses.dataclass(frozen=True)
 class TwoStackConfig(Config):
     """The two-stack network: spatial and temporal stacks, fc7 (+) fc7 -> fc8 -> softmax head."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "image_size": ">= 1",
+        "flow_length": ">= 1",
+        "feature_dim": ">= 1",
+        "num_classes": ">= 1",
+        "fc8_dropout": "[0, 1)",
+    }
 
     spatial: StackConfig = StackConfig()
     temporal: StackConfig = StackConfig()
@@ -120,6 +130,8 @@ class TwoStackConfig(Config):
 @dataclasses.dataclass(frozen=True)
 class MultiHeadConfig(Config):
     """A temporal stack with one named softmax head per dataset (multi-task pretraining)."""
+
+    RANGES: ClassVar[dict[str, str]] = {"image_size": ">= 1", "flow_length": ">= 1"}
 
     stack: StackConfig = StackConfig()
     image_size: int = 224  # input height = width, pixels

@@ -4,9 +4,14 @@ Two sources are understood:
 
 * ``layout="caffe"``: the widely used ``bvlc_alexnet.npy`` conversion of the Caffe model, a
   pickled dict ``{"conv1": [W, b], ..., "fc8": [W, b]}`` with conv kernels ``(kh, kw, cin/g,
-  cout)`` (TensorFlow HWIO) and fc kernels ``(in, out)``, fc6's input in (h, w, c) order.
+  cout)`` (TensorFlow HWIO) and fc kernels ``(in, out)``, fc6's input in (h, w, c) order. The
+  pickle is read by a restricted unpickler (:func:`introspect_jax.artifacts.load_data_pickle`)
+  that admits numpy arrays and dtypes, dicts, lists, tuples, strings and numbers only: a file
+  naming any other class is refused (:class:`WeightFileError` naming the file and the class)
+  before anything in it runs. ``np.load(allow_pickle=True)`` is never used.
 * ``layout="torchvision"``: a torchvision ``alexnet`` state dict, saved as ``.pth`` (torch is
-  imported only then) or as ``.npz`` with the same keys (``features.0.weight`` ... ,
+  imported only then, ``torch.load(weights_only=True)``: tensors only, no code) or as ``.npz``
+  (``np.load`` without pickles) with the same keys (``features.0.weight`` ... ,
   ``classifier.4.bias``). Conv kernels are OIHW and fc6's input is in (c, h, w) order; both
   are converted to this package's NHWC layout.
 
@@ -20,7 +25,6 @@ over RGB, replicate over the channels: Wang et al.'s cross-modality initialisati
 from __future__ import annotations
 
 import os
-import pickle
 import zipfile
 from collections.abc import Mapping
 from typing import Any
@@ -28,7 +32,13 @@ from typing import Any
 import jax
 import numpy as np
 
-from introspect_jax.artifacts import ArtifactError, load_artifact, save_artifact
+from introspect_jax.artifacts import (
+    ArtifactError,
+    UnsafePickleError,
+    load_artifact,
+    load_data_pickle,
+    save_artifact,
+)
 from introspect_jax.models.alexnet import (
     CONV_NAMES,
     FC_NAMES,
@@ -57,10 +67,14 @@ class WeightFileError(ArtifactError):
 
 def _read_caffe_npy(path: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     try:
-        raw = np.load(path, allow_pickle=True, encoding="latin1")
-        data = raw.item() if isinstance(raw, np.ndarray) else raw
-    except (OSError, ValueError, pickle.UnpicklingError, EOFError) as e:
+        raw = load_data_pickle(path)  # a restricted unpickler: nothing in the file is run
+    except UnsafePickleError as e:
+        raise WeightFileError(str(e)) from e
+    except (OSError, ArtifactError) as e:
         raise WeightFileError(f"{path}: cannot read as a bvlc_alexnet .npy dict ({e})") from e
+    data = (
+        raw.item() if isinstance(raw, np.ndarray) and raw.dtype.hasobject and raw.ndim == 0 else raw
+    )
     if not isinstance(data, Mapping):
         raise WeightFileError(f"{path}: expected a pickled dict {{'conv1': [W, b], ...}}")
     out = {}

@@ -36,6 +36,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time
+from typing import ClassVar
 
 import flax.linen as nn
 import jax
@@ -75,6 +76,21 @@ def init_state(
 @dataclasses.dataclass(frozen=True)
 class DepthCNNConfig(Config):
     """Settings of :class:`DepthCNNPerception` (CPU-sized default: ~40 s fit on 300 frames)."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "internal_size": ">= 8",
+        "features": ">= 1",
+        "init_idepth": "> 0",
+        "steps": ">= 1",
+        "batch_size": ">= 1",
+        "learning_rate": "> 0",
+        "weight_decay": ">= 0",
+        "beta": "[0, 1]",
+        "min_depth": "> 0",
+        "max_depth": "> 0",
+        "min_valid_fraction": "[0, 1]",
+        "infer_batch": ">= 1",
+    }
 
     internal_size: tuple[int, int] = (80, 60)  # (width, height) the net works at, pixels
     features: tuple[int, ...] = (8, 16, 32, 64)  # channels of the stem and each stride-2 level

@@ -49,6 +49,7 @@ import dataclasses
 import functools
 import math
 import time
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -74,6 +75,24 @@ LOG_CHI2_1_OFFSET = 1.2703628454614782
 @dataclasses.dataclass(frozen=True)
 class PatchRegressionConfig(Config):
     """Settings of :class:`PatchRegressionPerception` (CPU-sized default: fit ~10 s)."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "internal_size": ">= 8",
+        "stride": ">= 1",
+        "windows": ">= 1",
+        "orientation_bins": ">= 1",
+        "num_fourier": ">= 0",
+        "lengthscale": "> 0",
+        "ridge": "> 0",
+        "var_ridge": "> 0",
+        "residual_eps": "> 0",
+        "max_train_cells": ">= 1",
+        "chunk": ">= 1",
+        "min_depth": "> 0",
+        "max_depth": "> 0",
+        "min_valid_fraction": "[0, 1]",
+        "infer_batch": ">= 1",
+    }
 
     internal_size: tuple[int, int] = (80, 60)  # (width, height) features are computed at
     stride: int = 2  # cell side in internal pixels (the output grid is internal_size / stride)

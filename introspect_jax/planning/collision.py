@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +33,19 @@ from introspect_jax.configs import Config
 @dataclasses.dataclass(frozen=True)
 class CollisionConfig(Config):
     """Collision checking and trajectory costs."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "vehicle_radius": "> 0",
+        "margin": ">= 0",
+        "block": ">= 1",
+        "max_range": "> 0",
+        "unknown_depth": "> 0",
+        "w_collision": ">= 0",
+        "w_clearance": ">= 0",
+        "clearance_scale": "> 0",
+        "w_goal": ">= 0",
+        "w_smooth": ">= 0",
+    }
 
     vehicle_radius: float = 0.35  # radius of the sphere around the MAV, metres
     margin: float = 0.25  # safety margin added to the radius, metres

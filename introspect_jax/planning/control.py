@@ -26,7 +26,7 @@ forest canopies leave most room above bushes, and climbing keeps the horizon in 
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +39,21 @@ from introspect_jax.configs import Config
 @dataclasses.dataclass(frozen=True)
 class ControlConfig(Config):
     """Vehicle limits and controller gains."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "speed": ">= 0",
+        "max_speed": "> 0",
+        "max_accel": "> 0",
+        "max_yaw_rate": ">= 0",
+        "lookahead": "> 0",
+        "kp": ">= 0",
+        "kd": ">= 0",
+        "k_yaw": ">= 0",
+        "emergency_duration": ">= 0",
+        "emergency_speed": ">= 0",
+        "min_altitude": ">= 0",
+        "max_altitude": "> 0",
+    }
 
     speed: float = 1.5  # cruise speed, m/s (the paper's 1.5 m/s)
     max_speed: float = 2.5  # m/s

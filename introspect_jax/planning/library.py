@@ -26,6 +26,7 @@ import dataclasses
 import functools
 import itertools
 import os
+from typing import ClassVar
 
 import numpy as np
 
@@ -35,6 +36,15 @@ from introspect_jax.configs import Config
 @dataclasses.dataclass(frozen=True)
 class LibraryConfig(Config):
     """The candidate set and the selection."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "length": "> 0",
+        "samples": ">= 2",
+        "values_per_control": ">= 1",
+        "kh_max": ">= 0",
+        "kv_max": ">= 0",
+        "num_selected": ">= 1",
+    }
 
     length: float = 5.0  # arc length of every path, metres
     samples: int = 26  # points per path, evenly spaced in arc length (the first at 0)

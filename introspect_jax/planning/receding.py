@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -35,6 +35,8 @@ from introspect_jax.planning.library import LibraryConfig, trajectory_library
 @dataclasses.dataclass(frozen=True)
 class PlannerConfig(Config):
     """The planner: library, collision checking, control, goal and altitude limits."""
+
+    RANGES: ClassVar[dict[str, str]] = {"w_altitude": ">= 0", "w_hold": ">= 0"}
 
     library: LibraryConfig = LibraryConfig()
     collision: CollisionConfig = CollisionConfig()

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from introspect_jax.artifacts import ensure_writable_dir
 from introspect_jax.configs import check_preset
 from introspect_jax.data.flow_store import (
     ExtractConfig,
@@ -46,6 +47,7 @@ def run(
     """Extracts the flow of ``source`` (None: the built-in demo clips) into the store
     ``workdir``; returns the report of the whole store (failed videos named in it and in
     ``<workdir>/failures.json``)."""
+    ensure_writable_dir(workdir, "flow store folder")
     return extract_flow_store(
         demo_sequences() if source is None else source, workdir, cfg, progress=progress
     )

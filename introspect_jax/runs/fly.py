@@ -33,12 +33,13 @@ import multiprocessing
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import tqdm
 
 from introspect_jax import parallel
+from introspect_jax.artifacts import ensure_writable_dir
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.introspection.metrics import auroc
 from introspect_jax.introspection.online import (
@@ -65,6 +66,14 @@ UNTRAINED = ""  # FlyConfig.introspection_run value: a random-weight smoke netwo
 @dataclasses.dataclass(frozen=True)
 class FlyConfig(Config):
     """The whole experiment: which flights, with which introspector, how many processes."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "seeds": ">= 1",
+        "base_seed": ">= 0",
+        "workers": ">= 0",
+        "confidence": "(0, 1)",
+        "bootstrap": ">= 1",
+    }
 
     # One flight's loop (camera, perception, planner, pilot).
     loop: ClosedLoopConfig = ClosedLoopConfig(duration_s=40.0)
@@ -255,8 +264,7 @@ def run(cfg: FlyConfig, workdir: str | os.PathLike, *, progress: bool = True) ->
     intro_id = introspector_id(cfg.introspection_run) if need_intro else None
     if need_intro and cfg.introspection_run != UNTRAINED:
         _check_introspector(cfg)
-    fdir = root / "flights"
-    fdir.mkdir(parents=True, exist_ok=True)
+    fdir = ensure_writable_dir(root / "flights", "workdir")
     if parallel.is_main_process():
         (root / "config.json").write_text(cfg.to_json())
     tasks, done = [], {}

@@ -20,6 +20,7 @@ import os
 from pathlib import Path
 
 from introspect_jax import parallel
+from introspect_jax.artifacts import ensure_writable_dir
 from introspect_jax.configs import PRESETS, check_preset
 from introspect_jax.data.formats import read_sequence
 from introspect_jax.runs import DATA_ROOT
@@ -52,6 +53,7 @@ def folder(cfg: DatasetConfig, data_root: str | os.PathLike = DATA_ROOT) -> Path
 def run(cfg: DatasetConfig, workdir: str | os.PathLike, *, progress: bool = True) -> dict:
     """Writes (or completes) the dataset into ``workdir``; returns its ``dataset.json`` content
     (with ``"skipped"``: the sequences found finished). Every process returns it."""
+    ensure_writable_dir(workdir, "forest dataset folder")
     info = parallel.run_on_main_process(
         "forest dataset", write_dataset, workdir, cfg, progress=progress
     )

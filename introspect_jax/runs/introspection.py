@@ -32,7 +32,6 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -40,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from introspect_jax import parallel
+from introspect_jax.artifacts import ensure_writable_dir
 from introspect_jax.configs import check_preset
 from introspect_jax.data.loader import iterate, step_batches
 from introspect_jax.introspection import dataset as D
@@ -335,8 +335,8 @@ def run(
     """
     t0 = time.perf_counter()
     progress = progress and parallel.is_main_process()
-    workdir = Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    workdir = ensure_writable_dir(workdir)  # before any work: a folder we can write
+    parallel.local_batch_size(cfg.loop.batch_size)  # divisible, before the data stages
     if (train_sequences is None) != (val_sequences is None):
         raise ValueError("give both train_sequences and val_sequences, or neither")
     if train_sequences is None:

@@ -16,6 +16,7 @@ import json
 import os
 import time
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -29,6 +30,8 @@ from introspect_jax.runs import DATA_ROOT, forest
 @dataclasses.dataclass(frozen=True)
 class OnlineConfig(Config):
     """How to score a sequence with a trained introspector."""
+
+    RANGES: ClassVar[dict[str, str]] = {"threshold": "[0, 1]", "max_frames": ">= 0"}
 
     # The system whose score raises the alert ("" = the run's first).
     system: str = ""

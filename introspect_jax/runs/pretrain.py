@@ -37,7 +37,7 @@ import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -45,6 +45,7 @@ import numpy as np
 import optax
 
 from introspect_jax import parallel
+from introspect_jax.artifacts import ensure_writable_dir
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.data import action_clips
 from introspect_jax.data.builtin_actions import BuiltinActionsConfig, write_builtin_actions
@@ -72,6 +73,17 @@ DEFAULT_DATA_ROOT = os.path.join("checkpoints", "data")
 @dataclasses.dataclass(frozen=True)
 class PretrainConfig(Config):
     """A multi-task pretraining run. ``model.heads`` is set from the datasets' class lists."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "mix": ">= 0",
+        "split": "[1, 3]",
+        "eval_stacks": ">= 1",
+        "eval_chunk": ">= 1",
+        "max_eval_videos": ">= 0",
+        "workers": ">= 0",
+        "prefetch": ">= 0",
+        "bound": "> 0",
+    }
 
     model: MultiHeadConfig = MultiHeadConfig()
     optim: OptimConfig = OptimConfig()
@@ -355,6 +367,8 @@ def run(
     """
     t0 = time.perf_counter()
     progress = progress and parallel.is_main_process()
+    ensure_writable_dir(workdir)  # before any work: a folder we can write
+    parallel.local_batch_size(cfg.loop.batch_size)  # divisible, before the data stages
     builtin = datasets is None
     if builtin:
         datasets = builtin_paths(data_root, cfg, progress=progress)

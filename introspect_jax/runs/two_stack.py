@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from collections.abc import Iterator
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +20,7 @@ import numpy as np
 import optax
 
 from introspect_jax import parallel
+from introspect_jax.artifacts import ensure_writable_dir
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.data import synthetic_motion
 from introspect_jax.models.alexnet import TwoStackAlexNet, TwoStackConfig, two_stack_preset
@@ -32,6 +34,8 @@ from introspect_jax.train.steps import make_eval_step
 @dataclasses.dataclass(frozen=True)
 class TwoStackTrainConfig(Config):
     """A two-stack classification run on the built-in motion data."""
+
+    RANGES: ClassVar[dict[str, str]] = {"eval_batches": ">= 1"}
 
     model: TwoStackConfig = TwoStackConfig(num_classes=synthetic_motion.NUM_CLASSES)
     optim: OptimConfig = OptimConfig()
@@ -122,6 +126,8 @@ def run(
     cfg: TwoStackTrainConfig, workdir: str | os.PathLike, *, progress: bool = True
 ) -> tuple[TrainState, dict[str, float]]:
     """Trains (or resumes) the two-stack classifier; returns the state and final eval metrics."""
+    ensure_writable_dir(workdir)
+    parallel.local_batch_size(cfg.loop.batch_size)
     model, init_fn = make_init_fn(cfg)
     loss_fn, metrics_fn = classification_fns(model)
     optimizer = make_optimizer(cfg.optim)

@@ -61,7 +61,7 @@ import functools
 import time
 import zlib
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -102,6 +102,27 @@ DELIBERATIVE, EMERGENCY = 0, 1
 @dataclasses.dataclass(frozen=True)
 class ClosedLoopConfig(Config):
     """One closed-loop flight: camera, perception, planner, pilot, and what is recorded."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "image_size": ">= 16",
+        "fps": "> 0",
+        "duration_s": "> 0",
+        "altitude_m": "> 0",
+        "threshold": "[0, 1]",
+        "rearm_frames": ">= 0",
+        "ttc_s": "> 0",
+        "ttc_step_m": "> 0",
+        "reset_back_m": ">= 0",
+        "reset_clearance_m": ">= 0",
+        "reset_repeat_m": ">= 0",
+        "reset_lookahead_m": "> 0",
+        "reset_max_turn_deg": "[0, 180]",
+        "reset_step_deg": "> 0",
+        "forest_margin_m": ">= 0",
+        "start_clear_m": ">= 0",
+        "lead_s": ">= 0",
+        "max_strips": ">= 1",
+    }
 
     # Camera image (width, height), pixels: the size the introspection model was trained on.
     image_size: tuple[int, int] = (160, 120)

@@ -5,10 +5,12 @@ Layout of a run folder ``workdir``::
     workdir/ckpt/<step>/state/   the TrainState (orbax StandardSave)
     workdir/ckpt/<step>/config/  the run's config (orbax JsonSave)
 
-``restore`` puts the latest (or a given) step into an *abstract* state (``jax.eval_shape`` of the
+``restore`` puts the latest intact (or a given) step into an *abstract* state (``jax.eval_shape`` of the
 init function), after checking that the saved config agrees with the current one on the keys
 that fix the shapes (by default ``model``) and that every parameter has the saved shape; a
 mismatch raises :class:`CheckpointMismatchError` naming the folder and the first differences.
+A latest checkpoint whose files cannot be read (:class:`DamagedCheckpointError`) is set aside as
+``ckpt/<step>.damaged`` with a warning and the previous step is restored instead.
 
 Several processes: every process makes the ``Checkpointer`` and calls ``save`` / ``restore``
 at the same steps (orbax coordinates them: each array is written once, the config by process
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -32,6 +35,15 @@ from introspect_jax.configs import Config
 
 class CheckpointMismatchError(ValueError):
     """The checkpoint on disk does not fit the current config or state."""
+
+
+class DamagedCheckpointError(CheckpointMismatchError):
+    """A checkpoint whose files cannot be read (truncated, overwritten, a disk error)."""
+
+
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {text[0] if text else ''}"[:300]
 
 
 def _shapes(tree: Any) -> dict[str, tuple[int, ...]]:
@@ -104,9 +116,16 @@ class Checkpointer:
         return step
 
     def check_compatible(self, abstract_state: Any, step: int | None = None) -> None:
-        """Raises :class:`CheckpointMismatchError` if config or shapes differ from the saved."""
+        """Raises :class:`CheckpointMismatchError` if config or shapes differ from the saved
+        (:class:`DamagedCheckpointError` if the step's files cannot be read)."""
         step = self._resolve(step)
-        saved = self.saved_config(step)
+        try:
+            saved = self.saved_config(step)
+            meta = self._mngr.item_metadata(step)["state"]
+        except Exception as e:  # orbax raises various types for damaged files
+            raise DamagedCheckpointError(
+                f"checkpoint {self.directory}/{step} is unreadable: {_one_line(e)}"
+            ) from e
         for key in self.compatible_keys:
             a, b = saved.get(key), self.config.get(key)
             if a != b:
@@ -115,7 +134,6 @@ class Checkpointer:
                     f"run's.\n  saved:   {json.dumps(a, sort_keys=True)}\n  current: "
                     f"{json.dumps(b, sort_keys=True)}\nUse a new --workdir, or the saved config."
                 )
-        meta = self._mngr.item_metadata(step)["state"]
         tree = getattr(meta, "tree", meta)
         has_params = hasattr(abstract_state, "params")
         if has_params and not (isinstance(tree, Mapping) and "params" in tree):
@@ -137,19 +155,73 @@ class Checkpointer:
                 + more
             )
 
-    def restore(self, abstract_state: Any, step: int | None = None) -> Any:
-        """Restores step ``step`` (default: latest) into the structure of ``abstract_state``."""
-        step = self._resolve(step)
+    def _restore_step(self, abstract_state: Any, step: int) -> Any:
         self.check_compatible(abstract_state, step)
         try:
             restored = self._mngr.restore(
                 step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state))
             )
         except Exception as e:  # orbax raises various types for damaged files
-            raise CheckpointMismatchError(
-                f"cannot restore checkpoint {self.directory}/{step}: {e}"
+            raise DamagedCheckpointError(
+                f"cannot restore checkpoint {self.directory}/{step}: {_one_line(e)}"
             ) from e
         return restored["state"]
+
+    def restore(self, abstract_state: Any, step: int | None = None) -> Any:
+        """Restores step ``step`` (default: the latest intact one) into the structure of
+        ``abstract_state``.
+
+        With ``step=None`` a damaged latest checkpoint (unreadable files: a disk error, a
+        hand-edited or truncated file) is set aside as ``ckpt/<step>.damaged`` with a warning
+        and the step before it is restored, and so on; a checkpoint of another config or
+        model is never skipped (:class:`CheckpointMismatchError`).
+
+        Raises:
+          FileNotFoundError: no checkpoint (or not the given step).
+          CheckpointMismatchError: the saved config or shapes differ from the current ones.
+          DamagedCheckpointError: the given step, or every step, cannot be read.
+        """
+        if step is not None:
+            return self._restore_step(abstract_state, self._resolve(step))
+        steps = sorted(self.all_steps(), reverse=True)
+        if not steps:
+            self._resolve(None)  # raises FileNotFoundError naming the folder
+        damaged: list[str] = []
+        for s in steps:
+            try:
+                state = self._restore_step(abstract_state, s)
+            except DamagedCheckpointError as e:
+                damaged.append(str(e))
+                continue
+            if damaged:
+                for d in steps[: len(damaged)]:
+                    self._set_aside(d)
+                warnings.warn(
+                    f"{damaged[0]}; resuming from step {s} instead (the damaged "
+                    f"checkpoint{'s are' if len(damaged) > 1 else ' is'} kept as "
+                    f"{self.directory}/<step>.damaged)",
+                    stacklevel=2,
+                )
+            return state
+        raise DamagedCheckpointError(
+            f"no readable checkpoint in {self.directory}: " + "; ".join(damaged)
+        )
+
+    def _set_aside(self, step: int) -> None:
+        """Moves a damaged step out of orbax's sight (``<step>.damaged``), so that the run can
+        save that step again."""
+        from introspect_jax import parallel
+
+        if parallel.is_main_process():
+            src = os.path.join(self.directory, str(step))
+            dst = src + ".damaged"
+            n = 1
+            while os.path.exists(dst):
+                n += 1
+                dst = f"{src}.damaged{n}"
+            os.replace(src, dst)
+        parallel.barrier(f"checkpoint: set aside step {step}")
+        self._mngr.reload()
 
     def wait(self) -> None:
         self._mngr.wait_until_finished()

@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -45,6 +45,16 @@ from introspect_jax.train.steps import LossFn, make_train_step
 @dataclasses.dataclass(frozen=True)
 class LoopConfig(Config):
     """Length, logging, evaluation and checkpointing of a training run."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "total_steps": ">= 1",
+        "batch_size": ">= 1",
+        "log_every": ">= 0",
+        "eval_every": ">= 0",
+        "checkpoint_every": ">= 0",
+        "keep_checkpoints": ">= 1",
+        "seed": ">= 0",
+    }
 
     total_steps: int = 1000  # number of optimiser updates
     batch_size: int = 32  # examples per step, all devices and processes together (the global

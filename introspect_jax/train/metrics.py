@@ -43,8 +43,13 @@ class MetricsWriter:
         if self.enabled:
             workdir = os.fspath(workdir)
             os.makedirs(workdir, exist_ok=True)
-            self._tb = SummaryWriter(os.path.join(workdir, "tb"))
-            self._jsonl = open(os.path.join(workdir, "metrics.jsonl"), "a", encoding="utf-8")  # noqa: SIM115
+            # A resumed run repeats the steps after its checkpoint: drop what was logged for
+            # them (TensorBoard's purge_step, and the same for metrics.jsonl).
+            purge = initial_step + 1 if initial_step > 0 else None
+            self._tb = SummaryWriter(os.path.join(workdir, "tb"), purge_step=purge)
+            jsonl = os.path.join(workdir, "metrics.jsonl")
+            _keep_steps_up_to(jsonl, initial_step)
+            self._jsonl = open(jsonl, "a", encoding="utf-8")  # noqa: SIM115
         self._bar = tqdm.tqdm(
             total=total_steps,
             initial=initial_step,
@@ -85,6 +90,28 @@ class MetricsWriter:
         if self.enabled:
             self._tb.close()
             self._jsonl.close()
+
+
+def _keep_steps_up_to(path: str, step: int) -> None:
+    """Rewrites the log ``path`` without its records after ``step`` (and a half-written last
+    line, from a run killed while writing), so that a resumed run logs each step once."""
+    if not os.path.isfile(path):
+        return
+    with open(path, encoding="utf-8") as f:
+        lines = f.readlines()
+    keep = []
+    for line in lines:
+        try:
+            rec_step = int(json.loads(line)["step"])
+        except (ValueError, KeyError, TypeError):
+            continue
+        if rec_step <= step and line.endswith("\n"):
+            keep.append(line)
+    if len(keep) != len(lines):
+        tmp = path + ".tmp"
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.writelines(keep)
+        os.replace(tmp, path)
 
 
 def _jsonable(v: Any) -> Any:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import optax
@@ -13,6 +14,17 @@ from introspect_jax.configs import Config
 @dataclasses.dataclass(frozen=True)
 class OptimConfig(Config):
     """Optimiser and schedule."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "learning_rate": "> 0",
+        "momentum": "[0, 1)",
+        "weight_decay": ">= 0",
+        "warmup_steps": ">= 0",
+        "decay_every": ">= 1",
+        "decay_factor": "(0, 1]",
+        "total_steps": ">= 1",
+        "grad_clip_norm": ">= 0",
+    }
 
     name: str = "sgd"  # "sgd" (with momentum), "adam" or "adamw"
     learning_rate: float = 0.01  # peak learning rate

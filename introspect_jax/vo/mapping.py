@@ -18,7 +18,7 @@ Everything is a pure function of arrays of static shape (H, W), so it ``jit``s o
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -35,6 +35,35 @@ _HI = jax.lax.Precision.HIGHEST
 @dataclasses.dataclass(frozen=True)
 class MappingConfig(Config):
     """Settings of the depth filter (defaults after LSD-SLAM, converted to [0, 1] intensities)."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "min_grad": ">= 0",
+        "idepth_min": "> 0",
+        "idepth_max": "> 0",
+        "num_samples": ">= 2",
+        "search_sigmas": "> 0",
+        "min_search_px": ">= 0",
+        "max_ssd": "> 0",
+        "max_ssd_ratio": "> 0",
+        "sigma_i": "> 0",
+        "geo_sigma_px": ">= 0",
+        "min_epl_angle": ">= 0",
+        "min_epl_grad2": ">= 0",
+        "min_new_line_px": ">= 0",
+        "max_var": "> 0",
+        "outlier_chi2": "> 0",
+        "var_inc": ">= 1",
+        "propagate_var_mul": ">= 1",
+        "propagate_var_add": ">= 0",
+        "validity_gain": ">= 0",
+        "validity_loss": ">= 0",
+        "validity_max": "> 0",
+        "min_neighbours": ">= 0",
+        "fill_min": ">= 0",
+        "init_sigma_rel": "> 0",
+        "random_idepth": "> 0",
+        "random_var": "> 0",
+    }
 
     # Minimum gradient magnitude of a pixel that carries an estimate, intensity / pixel.
     min_grad: float = 5.0 / 255.0

@@ -18,6 +18,10 @@ from introspect_jax.geometry.sampling import bilinear_sample, downsample2
 
 _HI = jax.lax.Precision.HIGHEST
 
+# Pixels this close to the image edge are never used (the gradients' and the bilinear
+# sampler's support); a level needs more than 2 * CANDIDATE_BORDER pixels per side to have any.
+CANDIDATE_BORDER = 2
+
 
 def image_gradients(image: jax.Array) -> jax.Array:
     """Central-difference gradients ``0.5 * (I[x+1] - I[x-1])``, zero on the 1-pixel border.
@@ -95,7 +99,7 @@ class Points(NamedTuple):
 
 
 def candidate_mask(
-    image: jax.Array, idepth: jax.Array, min_grad: float, border: int = 2
+    image: jax.Array, idepth: jax.Array, min_grad: float, border: int = CANDIDATE_BORDER
 ) -> tuple[jax.Array, jax.Array]:
     """Pixels usable for alignment: gradient magnitude above ``min_grad`` and a known depth.
 

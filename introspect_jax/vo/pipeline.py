@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +30,8 @@ _HI = jax.lax.Precision.HIGHEST
 @dataclasses.dataclass(frozen=True)
 class VOConfig(Config):
     """Settings of :func:`run_vo`."""
+
+    RANGES: ClassVar[dict[str, str]] = {"kf_distance": "> 0", "kf_min_overlap": "[0, 1]"}
 
     align: AlignConfig = AlignConfig()
     mapping: mp.MappingConfig = mp.MappingConfig()

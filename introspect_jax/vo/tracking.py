@@ -7,15 +7,24 @@ weights on the variance-normalised residual, over an image pyramid. Every level 
 number of iterations (``lax.fori_loop``), so the function is a fixed-shape program that
 ``jit``s once and ``vmap``s over pairs (``align_batch``).
 
-Data contract: images float32 (H, W) in [0, 1], H and W divisible by ``2 ** (num_levels - 1)``;
-inverse depth float32 (H, W), 1/m, 0 (or NaN) where unknown; variance (H, W), 1/m^2; ``K``
-(3, 3) pixels; poses float32 (4, 4).
+Data contract: images float32 (H, W) in [0, 1] (an integer dtype, e.g. 8-bit grey levels,
+is refused with a ``TypeError``: divide by 255 first), H and W divisible by
+``2 ** (num_levels - 1)`` and large enough that the quality level has pixels inside the
+2-pixel border and the finest level can hold ``min_points`` points (``ValueError`` naming the
+smallest size otherwise); inverse depth float32 (H, W), 1/m, 0 (or NaN) where unknown; variance
+(H, W), 1/m^2; ``K`` (3, 3) pixels; poses float32 (4, 4) rigid transforms.
+
+Checks: shapes, dtypes and the minimum size are static and raise under ``jit`` and ``vmap``
+too. The value checks (finite images and ``K``, images within [0, 1], ``T_init`` finite and
+rigid) need concrete arrays, so they run only on an eager call; under an outer ``jit``/``vmap``
+the values are not checked (see :func:`align` for what a bad ``T_init`` gives there).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+import functools
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,10 +38,41 @@ from introspect_jax.vo import photometric as ph
 
 _HI = jax.lax.Precision.HIGHEST
 
+# Images may exceed [0, 1] by this much (rounding of resized or blended images stays far
+# inside; it is a quarter of an 8-bit grey level), beyond it they are refused.
+_RANGE_MARGIN = 1e-3
+# A T_init is rigid when max |R^T R - I| <= _ROT_TOL, det R > 0 and its last row is within
+# _ROW_TOL of (0, 0, 0, 1). Float32 poses composed frame after frame stay ~1e-5 from
+# orthonormal; a scale or a shear is far above. The pose is projected onto SE(3) anyway.
+_ROT_TOL = 1e-3
+_ROW_TOL = 1e-5
+
 
 @dataclasses.dataclass(frozen=True)
 class AlignConfig(Config):
     """Settings of :func:`align` (defaults follow LSD-SLAM, see shared/ANCHORS.md)."""
+
+    # Allowed ranges of the numeric fields (checked by ``Config`` when the config is built).
+    RANGES: ClassVar[dict[str, str]] = {
+        "num_levels": ">= 1",
+        "iterations": ">= 0",
+        "points_per_level": ">= 1",
+        "quality_level": ">= 0",
+        "min_grad": ">= 0",
+        "sigma_i": "> 0",
+        "huber": "> 0",
+        "lm_lambda0": ">= 0",
+        "lm_success": "(0, 1]",
+        "lm_fail": ">= 1",
+        "lm_lambda_min_fail": "> 0",
+        "max_diff_constant": ">= 0",
+        "max_diff_grad_mult": ">= 0",
+        "min_good_ratio": "[0, 1]",
+        "min_good_area": "[0, 1]",
+        "min_points": ">= 0",
+        "var_weight": ">= 0",
+        "default_idepth_var": ">= 0",
+    }
 
     # Pyramid levels (2x2 averaging); level 0 is full resolution.
     num_levels: int = 4
@@ -71,7 +111,7 @@ class AlignConfig(Config):
     # Inverse-depth variance assumed when ``idepth_var_ref`` is None, 1/m^2.
     default_idepth_var: float = 0.0
 
-    def __post_init__(self):
+    def __post_init__(self):  # after Config's type and RANGES checks
         if not 0 <= self.quality_level < self.num_levels:
             raise ValueError(f"AlignConfig.quality_level must be in [0, {self.num_levels})")
         if len(self.iterations) != self.num_levels:
@@ -98,8 +138,9 @@ class AlignResult(NamedTuple):
       good_area: float32 (), good pixels / image area (LSD-SLAM's point-usage test).
       usage: float32 (), fraction of usable reference pixels that land inside the current image.
       converged: bool (), the tracking-lost test passed (enough points, ``good_ratio`` and
-        ``good_area`` above their thresholds, finite pose).
-      iterations: int32 (), number of accepted LM steps over all levels.
+        ``good_area`` above their thresholds, finite pose, a rigid ``T_init``).
+      iterations: int32 (), number of accepted LM steps over all levels (0 when the pose
+        returned is ``T_init``, see :func:`align`).
       num_points: int32 (), selected reference points on the finest level.
     """
 
@@ -113,7 +154,127 @@ class AlignResult(NamedTuple):
     num_points: jax.Array
 
 
-def _check_inputs(image_ref, idepth_ref, image_cur, K, idepth_var_ref, T_init, num_levels):
+def _size_problem(H: int, W: int, cfg: AlignConfig) -> str | None:
+    """Why an (H, W) image (divisible by ``2 ** (num_levels - 1)``) can never track with
+    ``cfg``, or None: the quality level has no pixel inside the candidate border, or the
+    finest level's selection grid holds fewer than ``min_points`` cells with such a pixel."""
+    B = ph.CANDIDATE_BORDER
+    q = cfg.quality_level
+    Hq, Wq = H >> q, W >> q
+    if min(Hq, Wq) <= 2 * B:
+        return (
+            f"its quality level {q} is {Wq}x{Hq}, with no pixel inside the {B}-pixel border "
+            f"(each side needs >= {(2 * B + 1) << q} px)"
+        )
+    b = cfg.block_size(H, W)
+
+    def spans(n):  # select_points' cells along one axis that reach into [B, n - B)
+        start = np.arange(n // b) * b
+        return int(np.sum((start + b - 1 >= B) & (start <= n - B - 1)))
+
+    cells = spans(H) * spans(W)
+    if cells < cfg.min_points:
+        return (
+            f"at most {cells} points can be selected on the finest level, fewer than "
+            f"min_points={cfg.min_points}, so tracking could never converge"
+        )
+    return None
+
+
+@functools.lru_cache(maxsize=64)
+def _check_size(H: int, W: int, cfg: AlignConfig) -> None:
+    """Static: H, W divisible by the pyramid and large enough for ``cfg`` (ValueError)."""
+    m = 2 ** (cfg.num_levels - 1)
+    if H % m or W % m:
+        raise ValueError(
+            f"image size {W}x{H} must be divisible by 2**(num_levels-1) = {m}; "
+            "crop the images or lower AlignConfig.num_levels"
+        )
+    why = _size_problem(H, W, cfg)
+    if why is None:
+        return
+    n = next((n for n in range(m, 4097, m) if _size_problem(n, n, cfg) is None), None)
+    if n:
+        fix = f"the smallest square size that works is {n}x{n} (or lower num_levels / "
+        fix += "quality_level / min_points)"
+    else:
+        fix = "no size up to 4096 works: raise points_per_level or lower min_points"
+    raise ValueError(
+        f"image size {W}x{H} is too small for AlignConfig(num_levels={cfg.num_levels}, "
+        f"quality_level={cfg.quality_level}, min_points={cfg.min_points}): {why}; {fix}"
+    )
+
+
+def _check_float_image(name: str, x: jax.Array) -> None:
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        raise TypeError(
+            f"{name}: dtype {x.dtype}; expected float32 in [0, 1] "
+            "(convert 8-bit grey levels with x.astype(np.float32) / 255)"
+        )
+
+
+def _rigid_problem(T: np.ndarray) -> str | None:
+    """Why (..., 4, 4) ``T`` is not a rigid transform (host-side), or None."""
+    if not np.all(np.isfinite(T)):
+        return "contains NaN or inf"
+    R = T[..., :3, :3]
+    err = float(np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max())
+    det = float(np.linalg.det(R).min())
+    if err > _ROT_TOL or det <= 0:
+        return (
+            f"its rotation block is not a rotation (max |R^T R - I| = {err:.3g}, det {det:.3g}, "
+            f"tolerance {_ROT_TOL}); expected a rigid (4, 4) transform"
+        )
+    row = float(np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max())
+    if row > _ROW_TOL:
+        return f"its last row is not (0, 0, 0, 1) (off by {row:.3g})"
+    return None
+
+
+def _is_rigid(T: jax.Array) -> jax.Array:
+    """Traceable :func:`_rigid_problem` is None: bool () for one float32 (4, 4) ``T``."""
+    R = T[:3, :3]
+    RtR = jnp.matmul(R.T, R, precision=_HI)
+    return (
+        jnp.all(jnp.isfinite(T))
+        & (jnp.max(jnp.abs(RtR - jnp.eye(3, dtype=T.dtype))) <= _ROT_TOL)
+        & (jnp.linalg.det(R) > 0)
+        & (jnp.max(jnp.abs(T[3] - jnp.array([0.0, 0.0, 0.0, 1.0], T.dtype))) <= _ROW_TOL)
+    )
+
+
+def _check_values(images, K, T_init) -> None:
+    """Eager-only value checks (arrays of any leading batch shape; tracers are skipped).
+
+    Args:
+      images: ``((name, array), ...)`` float images, finite and within [0, 1].
+      K: ``(name, array)`` intrinsics, finite.
+      T_init: ``(name, array or None)`` poses, finite and rigid.
+    """
+    concrete = lambda x: x is not None and not isinstance(x, jax.core.Tracer)
+    for name, x in images:
+        if not concrete(x):
+            continue
+        a = np.asarray(x)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{name}: contains NaN or inf")
+        lo, hi = float(a.min()), float(a.max())
+        if lo < -_RANGE_MARGIN or hi > 1.0 + _RANGE_MARGIN:
+            raise ValueError(
+                f"{name}: values in [{lo:.4g}, {hi:.4g}]; expected float32 in [0, 1] "
+                "(divide 8-bit grey levels by 255)"
+            )
+    name, x = K
+    if concrete(x) and not np.all(np.isfinite(np.asarray(x))):
+        raise ValueError(f"{name}: contains NaN or inf")
+    name, x = T_init
+    if concrete(x):
+        why = _rigid_problem(np.asarray(x, np.float64))
+        if why:
+            raise ValueError(f"{name}: {why}")
+
+
+def _check_inputs(image_ref, idepth_ref, image_cur, K, idepth_var_ref, T_init, cfg):
     if image_ref.ndim != 2:
         raise ValueError(f"image_ref: expected a grey (H, W) image, got shape {image_ref.shape}")
     H, W = image_ref.shape
@@ -126,15 +287,15 @@ def _check_inputs(image_ref, idepth_ref, image_cur, K, idepth_var_ref, T_init, n
         raise ValueError(f"K: expected (3, 3) intrinsics, got shape {K.shape}")
     if T_init is not None and T_init.shape != (4, 4):
         raise ValueError(f"T_init: expected a (4, 4) pose, got shape {T_init.shape}")
-    m = 2 ** (num_levels - 1)
-    if H % m or W % m:
-        raise ValueError(
-            f"image size {W}x{H} must be divisible by 2**(num_levels-1) = {m}; "
-            "crop the images or lower AlignConfig.num_levels"
-        )
-    for name, x in (("image_ref", image_ref), ("image_cur", image_cur), ("K", K)):
-        if not isinstance(x, jax.core.Tracer) and not bool(np.all(np.isfinite(np.asarray(x)))):
-            raise ValueError(f"{name}: contains NaN or inf")
+    _check_float_image("image_ref", image_ref)
+    _check_float_image("image_cur", image_cur)
+    try:
+        _check_size(H, W, cfg)
+    except ValueError as e:
+        raise ValueError(f"image_ref: {e}") from None
+    _check_values(
+        (("image_ref", image_ref), ("image_cur", image_cur)), ("K", K), ("T_init", T_init)
+    )
 
 
 def _to_se3(T: jax.Array) -> jax.Array:
@@ -154,8 +315,9 @@ def _solve(H, g, lam):
     return jnp.where(jnp.all(jnp.isfinite(xi)), xi, jnp.zeros_like(xi))
 
 
-def _align_level(T, pts, cur_stack, K_l, iters, cfg: AlignConfig):
-    """Fixed-count LM on one pyramid level; returns (T, accepted steps)."""
+def _align_level(T, pts, cur_stack, K_l, iters, cfg: AlignConfig, active=True):
+    """Fixed-count LM on one pyramid level; returns (T, accepted steps). No step is accepted
+    where ``active`` (bool ()) is False."""
     ev = lambda T: ph.residuals(T, pts, cur_stack, K_l, sigma_i=cfg.sigma_i, huber=cfg.huber)
 
     def stats(res):
@@ -171,6 +333,7 @@ def _align_level(T, pts, cur_stack, K_l, iters, cfg: AlignConfig):
         T_new = jnp.matmul(SE3.exp(xi).as_matrix().astype(T.dtype), T, precision=_HI)
         H2, g2, cost2, n2 = stats(ev(T_new))
         ok = (cost2 < cost) & (n2 >= 6) & jnp.all(jnp.isfinite(T_new)) & jnp.any(xi != 0)
+        ok = ok & active
         lam_ok = lam * cfg.lm_success
         lam_bad = jnp.where(lam == 0, cfg.lm_lambda_min_fail, lam * cfg.lm_fail)
         pick = lambda a, b: jnp.where(ok, a, b)
@@ -204,7 +367,17 @@ def _align(image_ref, idepth_ref, image_cur, K, idepth_var_ref, T_init, cfg: Ali
         known = known & jnp.isfinite(var) & (var >= 0)
     d = jnp.where(known, d, 0.0)
     var = jnp.where(known, var * cfg.var_weight, 0.0)
-    T = jnp.eye(4, dtype=f32) if T_init is None else _to_se3(jnp.asarray(T_init, f32))
+    eye = jnp.eye(4, dtype=f32)
+    if T_init is None:
+        init_ok, T_given = jnp.bool_(True), None
+        T_start = eye
+    else:
+        # A non-finite or non-rigid T_init (only possible under trace: eager calls refuse it)
+        # runs no LM step, from the identity, and is returned as given (not converged).
+        T_given = jnp.asarray(T_init, f32)
+        init_ok = _is_rigid(T_given)
+        T_start = jnp.where(init_ok, _to_se3(T_given), eye)
+    T = T_start
 
     L = cfg.num_levels
     ref_pyr = ph.image_pyramid(image_ref, L)
@@ -219,13 +392,20 @@ def _align(image_ref, idepth_ref, image_cur, K, idepth_var_ref, T_init, cfg: Ali
             ref_pyr[lvl], d_l, v_l, K_l, block=cfg.block_size(*d_l.shape), min_grad=cfg.min_grad
         )
         cur_stack = jnp.concatenate([cur_pyr[lvl][..., None], ph.image_gradients(cur_pyr[lvl])], -1)
-        T, acc = _align_level(T, pts, cur_stack, K_l, cfg.iterations[lvl], cfg)
+        T, acc = _align_level(T, pts, cur_stack, K_l, cfg.iterations[lvl], cfg, init_ok)
         accepted = accepted + acc
         if lvl == 0:
             num_points = jnp.sum(pts.mask).astype(jnp.int32)
             sel_pts, sel_stack = pts, cur_stack
         if lvl == cfg.quality_level:
             q_stack = cur_stack
+
+    # Degenerate input (too few points for a 6-DoF fit, or a non-finite estimate): the LM's
+    # pose is noise fitted to a handful of pixels, so the pose stays T_init. The quality below
+    # is then that of T_init.
+    degenerate = (num_points < cfg.min_points) | ~jnp.all(jnp.isfinite(T))
+    T = jnp.where(degenerate, T_start, T)
+    accepted = jnp.where(degenerate, 0, accepted)
 
     # Quality on all semi-dense pixels of one level (LSD-SLAM's good/bad counts).
     q = cfg.quality_level
@@ -241,15 +421,16 @@ def _align(image_ref, idepth_ref, image_cur, K, idepth_var_ref, T_init, cfg: Ali
     usage = n_valid / jnp.maximum(n_cand, 1)
     res_sel = ph.residuals(T, sel_pts, sel_stack, K, sigma_i=cfg.sigma_i, huber=cfg.huber)
     cost = jnp.sum(res_sel.cost) / jnp.maximum(jnp.sum(res_sel.valid), 1)
-    finite = jnp.all(jnp.isfinite(T))
     converged = (
-        finite
-        & (num_points >= cfg.min_points)
+        ~degenerate
+        & init_ok
         & (n_valid > 0)
         & (good_ratio >= cfg.min_good_ratio)
         & (good_area >= cfg.min_good_area)
     )
-    T = jnp.where(finite, _to_se3(T), jnp.eye(4, dtype=f32))
+    T = _to_se3(T)
+    if T_given is not None:
+        T = jnp.where(init_ok, T, T_given)
     return AlignResult(
         T_cur_ref=T,
         cost=cost.astype(f32),
@@ -289,16 +470,40 @@ def align(
       config: :class:`AlignConfig` (defaults when None).
 
     Returns:
-      :class:`AlignResult`. On degenerate input (no textured pixel with depth) the pose stays
-      at ``T_init``, ``converged`` is False and every field is finite.
+      :class:`AlignResult`. ``converged`` False says the tracking-lost test failed; the pose
+      is then one of two kinds:
 
-    Works eagerly (dispatching to a cached ``jit``), inside ``jit`` and under ``vmap``.
+      * Degenerate input: fewer than ``config.min_points`` usable reference points (textured,
+        with depth, inside the border) on the finest level (a textureless or saturated image,
+        no depth), or a non-finite estimate. ``T_cur_ref`` is ``T_init`` (projected onto SE(3);
+        the identity when None), ``iterations`` 0, the quality fields are those of that pose,
+        and every field is finite.
+      * Otherwise (enough points, but ``good_ratio`` / ``good_area`` below their thresholds):
+        ``T_cur_ref`` is the LM's estimate, often better than ``T_init`` (e.g. under partial
+        occlusion); whether to use it is the caller's choice (``VOConfig.use_prediction_when_
+        lost`` keeps the prediction).
+
+    Raises:
+      TypeError: an image of an integer dtype (8-bit grey levels: pass float32 in [0, 1]).
+      ValueError: (naming the argument) a wrong shape; an image size not divisible by
+        ``2 ** (num_levels - 1)`` or too small for ``config`` (the quality level needs pixels
+        inside the 2-pixel border, the finest level room for ``min_points`` points; the
+        message names the smallest size) -- these are static and raise under ``jit`` too; and,
+        on an eager call only, NaN/inf in an image or ``K``, an image outside [0, 1] (by more
+        than 1e-3), or a ``T_init`` that is not finite or not rigid (``R`` orthonormal within
+        1e-3 with det > 0, last row (0, 0, 0, 1)).
+
+    Works eagerly (dispatching to a cached ``jit``), inside ``jit`` and under ``vmap``. Under
+    an outer ``jit``/``vmap`` the values are tracers and are not checked: images are aligned
+    as they are, and a non-finite or non-rigid ``T_init`` runs no LM step and gives
+    ``converged`` False, ``iterations`` 0 and ``T_cur_ref`` equal to ``T_init`` as given (a
+    NaN stays NaN, visible downstream), with the quality fields evaluated at the identity.
     """
     cfg = config or AlignConfig()
     image_ref, idepth_ref, image_cur, K = map(jnp.asarray, (image_ref, idepth_ref, image_cur, K))
     var = None if idepth_var_ref is None else jnp.asarray(idepth_var_ref)
     T0 = None if T_init is None else jnp.asarray(T_init)
-    _check_inputs(image_ref, idepth_ref, image_cur, K, var, T0, cfg.num_levels)
+    _check_inputs(image_ref, idepth_ref, image_cur, K, var, T0, cfg)
     return _align_jit(image_ref, idepth_ref, image_cur, K, var, T0, cfg)
 
 
@@ -323,6 +528,11 @@ def align_batch(
 
     Returns:
       :class:`AlignResult` with a leading batch axis B on every field.
+
+    Raises:
+      TypeError / ValueError: as :func:`align`, naming the batch argument; the value checks
+      (finite, images in [0, 1], rigid ``T_init``) run when the arrays are concrete, i.e. not
+      when ``align_batch`` is itself called under ``jit``/``vmap``.
     """
     cfg = config or AlignConfig()
     images_ref, idepths_ref, images_cur, K = map(
@@ -333,6 +543,19 @@ def align_batch(
     k_axis = 0 if K.ndim == 3 else None
     var = None if idepth_vars_ref is None else jnp.asarray(idepth_vars_ref)
     T0 = None if T_init is None else jnp.asarray(T_init)
+    if T0 is not None and T0.shape != (images_ref.shape[0], 4, 4):
+        raise ValueError(f"T_init: expected (B, 4, 4) poses, got shape {T0.shape}")
+    # The per-pair checks run again inside the vmap (shapes, as "image_ref"...); these name
+    # the batch arguments, and the value checks can only run here, before the jit.
+    _check_float_image("images_ref", images_ref)
+    _check_float_image("images_cur", images_cur)
+    try:
+        _check_size(*images_ref.shape[1:], cfg)
+    except ValueError as e:
+        raise ValueError(f"images_ref: {e}") from None
+    _check_values(
+        (("images_ref", images_ref), ("images_cur", images_cur)), ("K", K), ("T_init", T0)
+    )
     return _align_batch_jit(images_ref, idepths_ref, images_cur, K, var, T0, cfg, k_axis)
 
 

@@ -9,8 +9,11 @@ Layout::
 
 Sequence ``i`` uses preset ``presets[i % len(presets)]`` and seed ``seed * 100003 + i``; the first
 ``N - n_val`` sequences are the training split and the last ``n_val`` the validation split (the
-paper splits by contiguous sequences, never by frames). Finished sequences (``meta.json``
-present, same seed, preset and frame count) are skipped, so a killed run resumes.
+paper splits by contiguous sequences, never by frames). A finished sequence (``meta.json``
+present) whose recorded settings (``meta.json``'s ``dataset_settings``: seed, preset, frame count,
+image size, camera effects, stereo, flight and render settings) equal the current ones is
+skipped, so a killed run resumes; one written with other settings is reported in one line and
+rewritten, never reused.
 """
 
 from __future__ import annotations
@@ -18,7 +21,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 from pathlib import Path
+from typing import ClassVar
 
 from tqdm import tqdm
 
@@ -35,6 +40,15 @@ from introspect_jax.world.simulate import iter_simulation, per_frame_meta, plan_
 @dataclasses.dataclass(frozen=True)
 class DatasetConfig(Config):
     """What :func:`write_dataset` writes (defaults: a small dataset, minutes on a 2-core CPU)."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "num_sequences": ">= 1",
+        "num_frames": ">= 2",
+        "image_size": ">= 16",
+        "val_fraction": "[0, 1)",
+        "seed": ">= 0",
+        "batch": ">= 1",
+    }
 
     # Number of sequences.
     num_sequences: int = 6
@@ -90,19 +104,35 @@ def sequence_entries(cfg: DatasetConfig) -> list[dict]:
     return out
 
 
-def _finished(root: Path, entry: dict, cfg: DatasetConfig) -> bool:
+def _settings(entry: dict, cfg: DatasetConfig, effects, stereo, flight, render) -> dict:
+    """Everything a written sequence depends on (JSON-normalised)."""
+    d = {
+        "seed": entry["seed"],
+        "preset": entry["preset"],
+        "num_frames": cfg.num_frames,
+        "image_size": list(cfg.image_size),
+        "effects": effects.to_dict(),
+        "stereo": None if stereo is None else stereo.to_dict(),
+        "flight": (flight or FlightConfig()).to_dict(),
+        "render": (render or RenderConfig()).to_dict(),
+    }
+    return json.loads(json.dumps(d))
+
+
+def _finished(root: Path, settings: dict) -> bool:
+    """Whether ``root`` holds a complete sequence written with ``settings`` (one written with
+    other settings is reported and will be rewritten)."""
     if not is_complete(root):
         return False
     try:
         meta = json.loads((root / "meta.json").read_text())
     except (OSError, ValueError):
         return False
-    return (
-        meta.get("seed") == entry["seed"]
-        and meta.get("preset") == entry["preset"]
-        and len(meta.get("segments", [])) == cfg.num_frames
-        and list(meta.get("image_size", [])) == list(cfg.image_size)
-    )
+    old = meta.get("dataset_settings") or {}
+    differs = sorted(k for k in settings if old.get(k) != settings[k])
+    if differs:
+        print(f"{root}: written with other {', '.join(differs)}; rewriting it", file=sys.stderr)
+    return not differs
 
 
 def write_dataset(
@@ -129,7 +159,8 @@ def write_dataset(
     skipped = 0
     for e in entries:
         root = out / e["name"]
-        if _finished(root, e, cfg):
+        settings = _settings(e, cfg, effects, stereo, flight, render)
+        if _finished(root, settings):
             bar.update(cfg.num_frames)
             skipped += 1
             continue
@@ -169,7 +200,7 @@ def write_dataset(
             bar.update(len(chunk["index"]))
         meta = plan.meta()
         meta.update(per_frame_meta(plan, gains, bright, over, under))
-        meta.update(preset=e["preset"], split=e["split"], name=e["name"])
+        meta.update(preset=e["preset"], split=e["split"], name=e["name"], dataset_settings=settings)
         n = cfg.num_frames
         wr.close([i / plan.flight_cfg.fps for i in range(n)], plan.flight.T_w_c, meta)
     bar.close()

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -30,6 +31,23 @@ _HI = jax.lax.Precision.HIGHEST
 @dataclasses.dataclass(frozen=True)
 class EffectsConfig(Config):
     """Camera effect switches and parameters (defaults: a small global-shutter MAV camera)."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "ae_target": "(0, 1)",
+        "ae_rate": "[0, 1]",
+        "ae_min_gain": "> 0",
+        "ae_max_gain": "> 0",
+        "ae_meter_cap": "> 0",
+        "fixed_gain": "> 0",
+        "shutter_s": ">= 0",
+        "blur_samples": ">= 1",
+        "read_noise": ">= 0",
+        "shot_noise": ">= 0",
+        "glare_strength": ">= 0",
+        "glare_threshold": "> 0",
+        "vignetting_strength": "[0, 1]",
+        "gamma": "> 0",
+    }
 
     # Auto-exposure that follows brightness changes with a lag (over/under-exposure).
     auto_exposure: bool = True

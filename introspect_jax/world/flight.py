@@ -20,7 +20,7 @@ frames, are removed); the avoidance keeps the number removed small.
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
@@ -35,6 +35,31 @@ _G = 9.81
 @dataclasses.dataclass(frozen=True)
 class FlightConfig(Config):
     """Flight model and segment schedule."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "speed_mps": ">= 0",
+        "fps": "> 0",
+        "altitude_m": "> 0",
+        "cruise_s": ">= 0",
+        "lead_in_s": ">= 0",
+        "fast_yaw_dps": ">= 0",
+        "fast_yaw_s": ">= 0",
+        "rotation_dps": ">= 0",
+        "rotation_s": ">= 0",
+        "climb_m": ">= 0",
+        "climb_mps": "> 0",
+        "descent_mps": "> 0",
+        "open_ground_s": ">= 0",
+        "open_ground_radius_m": ">= 0",
+        "clearance_m": ">= 0",
+        "wander_dps": ">= 0",
+        "avoid_lookahead_m": "> 0",
+        "avoid_dps": ">= 0",
+        "speed_tau_s": "> 0",
+        "brake_tau_s": "> 0",
+        "yaw_tau_s": "> 0",
+        "climb_tau_s": "> 0",
+    }
 
     # Cruise speed, m/s (the paper: 1.5).
     speed_mps: float = 1.5

@@ -11,7 +11,7 @@ or bush; the renderer (:mod:`introspect_jax.world.render`) pads it and moves it 
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
@@ -29,6 +29,24 @@ class ForestConfig(Config):
     (1 per 6x6 m², summer), ``summer`` (1 per 8x8 m²) and ``winter`` (1 per 8x8 m², snow ground
     with little texture, snow-capped conifers, low sun).
     """
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "density": ">= 0",
+        "trunk_radius": "> 0",
+        "trunk_height": "> 0",
+        "max_lean_deg": "[0, 90)",
+        "min_gap": ">= 0",
+        "crown_base": ">= 0",
+        "crown_radius": "> 0",
+        "crown_aspect": "> 0",
+        "bush_density": ">= 0",
+        "bush_radius": "> 0",
+        "sun_elevation_deg": "[-90, 90]",
+        "sun_elevation_range": "[-90, 90]",
+        "sun_intensity": ">= 0",
+        "ambient": ">= 0",
+        "fog_distance": "> 0",
+    }
 
     # Trees per square metre of the Poisson process (before the hard-core spacing rule).
     density: float = 1.0 / 64.0

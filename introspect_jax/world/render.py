@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -74,6 +74,18 @@ __all__ = [
 @dataclasses.dataclass(frozen=True)
 class RenderConfig(Config):
     """Renderer and camera-rig parameters."""
+
+    RANGES: ClassVar[dict[str, str]] = {
+        "max_trees": ">= 0",
+        "max_bushes": ">= 0",
+        "strip_px": ">= 1",
+        "max_shadow_trees": ">= 0",
+        "octaves": ">= 1",
+        "hfov_deg": "(0, 180)",
+        "baseline_m": "> 0",
+        "sun_disk_deg": "> 0",
+        "crown_extinction": ">= 0",
+    }
 
     # Trees (trunk + crown) intersected per image strip: the nearest of those seen through the
     # strip (or whose shadow is), by horizontal distance.

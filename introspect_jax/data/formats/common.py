@@ -5,7 +5,9 @@ Depth PNGs keep TUM's factor 5000 (0.2 mm steps): uint16 ``round(depth * 5000)``
 beyond 65535 / 5000 = 13.1 m and invalid depths are stored as 0. TUM trajectory files hold one
 ``timestamp tx ty tz qx qy qz qw`` line a pose (``T_w_c``; ``#`` lines are comments). Readers raise
 ``FileNotFoundError`` / ``ValueError`` naming the file (and line) for a missing file, a truncated
-or undecodable PNG, or a malformed line.
+or undecodable PNG, or a malformed line; :func:`check_K` (intrinsics: finite, positive focal
+lengths, last row ``0 0 1``) and :func:`check_frame_size` (a frame of another size than the
+sequence's ``image_size``) raise ``ValueError`` naming the file as well.
 """
 
 from __future__ import annotations
@@ -29,6 +31,49 @@ def _need(path: Path) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: file not found")
     return path
+
+
+def check_K(K, where) -> np.ndarray:
+    """Checks pinhole intrinsics and returns them as float64 (3, 3).
+
+    Args:
+      K: (3, 3) intrinsics, pixels: ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``.
+      where: what to name in the error (the file K came from).
+    Raises:
+      ValueError naming ``where``: not 3x3, a non-finite entry, ``fx`` or ``fy`` <= 0, or a
+      last row other than ``0 0 1``.
+    """
+    try:
+        K = np.asarray(K, np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: K is not a 3x3 matrix of numbers: {K!r}") from None
+    if K.shape != (3, 3):
+        raise ValueError(f"{where}: K must be 3x3, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f"{where}: K has non-finite entries: {K.tolist()}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(
+            f"{where}: K has a non-positive focal length (fx={K[0, 0]:g}, fy={K[1, 1]:g} px)"
+        )
+    if not np.array_equal(K[2], [0.0, 0.0, 1.0]):
+        raise ValueError(f"{where}: K's last row must be [0, 0, 1], got {K[2].tolist()}")
+    return K
+
+
+def check_frame_size(img: np.ndarray, path, image_size: tuple[int, int], source: str) -> np.ndarray:
+    """Returns ``img`` (H, W, ...) when it is ``image_size`` = (width, height) pixels.
+
+    Raises:
+      ValueError naming the PNG ``path``, its size and ``image_size`` (and ``source``, where
+      that size comes from).
+    """
+    h, w = img.shape[:2]
+    if (w, h) != tuple(image_size):
+        raise ValueError(
+            f"{path}: frame is {w}x{h} px but the sequence's image size is "
+            f"{image_size[0]}x{image_size[1]} px ({source})"
+        )
+    return img
 
 
 def read_png(path, *, unchanged: bool = False) -> np.ndarray:

@@ -6,10 +6,16 @@
         image_2/000000.png      8-bit RGB, left camera      image_3/  RGB, right camera
         calib.txt               "Pn: 12 numbers" rectified 3x4 projection matrices P0..P3
         times.txt               one timestamp (seconds) a line
-      poses/NN.txt              12 numbers a line, 3x4 row-major T_w_c0   [optional: 00-10 only]
+      poses/NN.txt              12 numbers a line, 3x4 row-major T_w_c0   [00-10 only]
 
 ``K`` and the stereo baseline come from the projection matrices; stereo depth is computed on
 demand (SGBM, :func:`introspect_jax.data.stereo.sgbm_depth`).
+
+A :class:`~introspect_jax.data.sequence.Sequence` carries ground-truth poses, so a missing
+``poses/NN.txt`` raises ``FileNotFoundError`` naming it; ``require_groundtruth=False`` opens
+such a sequence (the test sequences 11-21) with all poses NaN. ``K`` is checked when opened
+(finite, positive focal length: ``ValueError`` naming ``calib.txt``), and a frame whose size
+differs from the first left frame's raises ``ValueError`` naming the PNG when it is read.
 """
 
 from __future__ import annotations
@@ -18,7 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from introspect_jax.data.formats.common import _LazyBase, _lines, _numbers, read_png
+from introspect_jax.data.formats.common import (
+    _LazyBase,
+    _lines,
+    _numbers,
+    check_frame_size,
+    check_K,
+    read_png,
+)
 from introspect_jax.image import rgb_to_grey
 
 
@@ -51,7 +64,8 @@ def read_kitti_poses(path) -> np.ndarray:
 
 class KittiSequence(_LazyBase):
     """A KITTI odometry sequence: ``<root>/sequences/NN/{image_0..3, calib.txt, times.txt}`` and
-    ``<root>/poses/NN.txt`` (optional: sequences 11-21 have none, poses are NaN).
+    ``<root>/poses/NN.txt`` (required unless ``require_groundtruth=False``: sequences 11-21
+    have none, their poses are then NaN).
 
     ``color=False`` reads the grey pair (image_0 left, image_1 right; ``rgb`` repeats grey in
     three channels), ``color=True`` the colour pair (image_2, image_3). ``K`` and the baseline
@@ -61,18 +75,27 @@ class KittiSequence(_LazyBase):
     truth); :meth:`depth` is None (KITTI odometry has no dense depth).
     """
 
-    def __init__(self, root, sequence: str | int = "00", *, color: bool = False, stereo=None):
+    def __init__(
+        self,
+        root,
+        sequence: str | int = "00",
+        *,
+        color: bool = False,
+        stereo=None,
+        require_groundtruth: bool = True,
+    ):
         self.root = Path(root)
         seq = f"{int(sequence):02d}" if str(sequence).isdigit() else str(sequence)
         self.name = f"kitti_{seq}"
         self.dir = self.root / "sequences" / seq
         if not self.dir.is_dir():
             raise FileNotFoundError(f"{self.dir}: KITTI sequence folder not found")
-        calib = read_kitti_calib(self.dir / "calib.txt")
+        cpath = self.dir / "calib.txt"
+        calib = read_kitti_calib(cpath)
         left, right = ("P2", "P3") if color else ("P0", "P1")
         self._cams = ("image_2", "image_3") if color else ("image_0", "image_1")
         P_l, P_r = calib[left], calib[right]
-        self.K = P_l[:, :3].copy()
+        self.K = check_K(P_l[:, :3], f"{cpath}: {left}")
         fx = self.K[0, 0]
         self.baseline = float((P_l[0, 3] - P_r[0, 3]) / fx)
         tpath = self.dir / "times.txt"
@@ -89,19 +112,30 @@ class KittiSequence(_LazyBase):
             T_c0_c = np.eye(4)
             T_c0_c[:3, 3] = -t_l
             self.poses = T0 @ T_c0_c
+        elif require_groundtruth:
+            raise FileNotFoundError(
+                f"{ppath}: file not found (KITTI has poses for sequences 00-10 only); pass "
+                "require_groundtruth=False to open it with NaN poses"
+            )
         else:
             self.poses = np.full((len(self.timestamps), 4, 4), np.nan)
         dt = np.diff(self.timestamps)
         self.fps = float(1.0 / np.median(dt)) if len(dt) and np.median(dt) > 0 else 10.0
         self.color = color
         self._stereo_cfg = stereo
-        self.image_size = (0, 0)
+        self.image_size = None
         if len(self.timestamps):
             h, w = self._read(0, 0).shape[:2]
             self.image_size = (w, h)
+        else:
+            self.image_size = (0, 0)
 
     def _read(self, cam: int, i: int) -> np.ndarray:
-        return read_png(self.dir / self._cams[cam] / f"{self._check(i):06d}.png")
+        path = self.dir / self._cams[cam] / f"{self._check(i):06d}.png"
+        img = read_png(path)
+        if self.image_size is None:  # the first left frame, which sets the size
+            return img
+        return check_frame_size(img, path, self.image_size, f"the first {self._cams[0]} frame")
 
     def _as_rgb(self, img: np.ndarray) -> np.ndarray:
         if img.ndim == 2:

@@ -16,6 +16,16 @@
 Depth PNGs use factor ``depth_factor`` (TUM's 5000; see :mod:`.common`). ``meta.json`` is
 written last, so its presence (with the frame count matching) marks the sequence complete
 (:func:`is_complete`).
+
+:class:`OurSequence` checks when it opens a folder: ``calibration.json`` is valid JSON with the
+keys above, ``K`` finite with positive focal lengths and last row ``0 0 1``
+(:func:`~.common.check_K`), ``image_size`` two positive integers, and every pose line of
+``groundtruth.txt`` finite (one pose a frame, as many as ``num_frames``); otherwise
+``ValueError`` naming the file (and line). A frame (rgb, right, depth, stereo_depth, surface)
+whose PNG is not ``image_size`` raises ``ValueError`` naming the PNG and both sizes when it is
+read. A folder holding ``meta.json`` but no ``calibration.json`` is ours with its calibration
+lost: :func:`~introspect_jax.data.formats.open_sequence` raises ``FileNotFoundError`` naming
+``calibration.json`` (it does not open it as TUM, whose ``rgb.txt`` ours also writes).
 """
 
 from __future__ import annotations
@@ -30,6 +40,8 @@ from introspect_jax.data.formats.common import (
     DEPTH_FACTOR,
     _LazyBase,
     _need,
+    check_frame_size,
+    check_K,
     depth_to_png,
     read_depth_png,
     read_png,
@@ -174,16 +186,26 @@ class OurSequence(_LazyBase):
             calib = json.loads(cpath.read_text())
         except json.JSONDecodeError as e:
             raise ValueError(f"{cpath}:{e.lineno}: invalid JSON ({e.msg})") from None
+        if not isinstance(calib, dict):
+            raise ValueError(f"{cpath}: expected a JSON object, got {type(calib).__name__}")
         for key in ("K", "image_size", "baseline", "fps"):
             if key not in calib:
                 raise ValueError(f"{cpath}: missing key {key!r}")
-        self.K = np.asarray(calib["K"], np.float64)
-        if self.K.shape != (3, 3):
-            raise ValueError(f"{cpath}: K must be 3x3, got shape {self.K.shape}")
-        self.image_size = (int(calib["image_size"][0]), int(calib["image_size"][1]))
-        self.baseline = None if calib["baseline"] is None else float(calib["baseline"])
-        self.fps = float(calib["fps"])
-        self.depth_factor = float(calib.get("depth_factor", DEPTH_FACTOR))
+        self.K = check_K(calib["K"], cpath)
+        size = calib["image_size"]
+        ok = isinstance(size, list) and len(size) == 2
+        ok = ok and all(
+            isinstance(v, int | float) and v > 0 and float(v).is_integer() for v in size
+        )
+        if not ok:
+            raise ValueError(f"{cpath}: image_size must be [width, height] > 0, got {size!r}")
+        self.image_size = (int(size[0]), int(size[1]))
+        try:
+            self.baseline = None if calib["baseline"] is None else float(calib["baseline"])
+            self.fps = float(calib["fps"])
+            self.depth_factor = float(calib.get("depth_factor", DEPTH_FACTOR))
+        except (TypeError, ValueError):
+            raise ValueError(f"{cpath}: baseline, fps and depth_factor must be numbers") from None
         gt = self.root / "groundtruth.txt"
         self.timestamps, self.poses = read_tum_trajectory(gt)
         n = calib.get("num_frames")
@@ -200,28 +222,37 @@ class OurSequence(_LazyBase):
     def _file(self, stream: str, i: int) -> Path:
         return self.root / stream / f"{self._check(i):06d}.png"
 
+    def _png(self, stream: str, i: int, *, depth: bool = False, unchanged: bool = False):
+        path = self._file(stream, i)
+        img = (
+            read_depth_png(path, self.depth_factor)
+            if depth
+            else read_png(path, unchanged=unchanged)
+        )
+        return check_frame_size(img, path, self.image_size, "calibration.json")
+
     def rgb(self, i: int) -> np.ndarray:
-        return read_png(self._file("rgb", i)).astype(np.float32) / 255.0
+        return self._png("rgb", i).astype(np.float32) / 255.0
 
     def right(self, i: int) -> np.ndarray | None:
         if "right" not in self._streams:
             return None
-        return read_png(self._file("right", i)).astype(np.float32) / 255.0
+        return self._png("right", i).astype(np.float32) / 255.0
 
     def depth(self, i: int) -> np.ndarray | None:
         if "depth" not in self._streams:
             return None
-        return read_depth_png(self._file("depth", i), self.depth_factor)
+        return self._png("depth", i, depth=True)
 
     def stereo_depth(self, i: int) -> np.ndarray | None:
         if "stereo_depth" not in self._streams:
             return None
-        return read_depth_png(self._file("stereo_depth", i), self.depth_factor)
+        return self._png("stereo_depth", i, depth=True)
 
     def surface(self, i: int) -> np.ndarray | None:
         if "surface" not in self._streams:
             return None
-        return read_png(self._file("surface", i), unchanged=True)
+        return self._png("surface", i, unchanged=True)
 
 
 def read_sequence(root) -> OurSequence:
