@@ -362,6 +362,27 @@ def test_a_damaged_latest_checkpoint_falls_back_to_the_previous(tmp_path):
         np.testing.assert_array_equal(a, b)  # the same steps on the same batches
 
 
+def test_a_checkpoint_of_other_training_data_is_not_resumed(tmp_path):
+    import optax
+    from test_train import _linear_problem
+
+    from introspect_jax.train.checkpoint import CheckpointMismatchError
+    from introspect_jax.train.loop import train_loop
+
+    init_fn, loss_fn, batches = _linear_problem()
+    loop = LoopConfig(total_steps=2, batch_size=8, log_every=1, eval_every=0, checkpoint_every=2)
+
+    def run(identity, steps):
+        return train_loop(workdir=tmp_path, loop=loop.replace(total_steps=steps), init_fn=init_fn,
+                          loss_fn=loss_fn, optimizer=optax.sgd(0.1), batches=batches,
+                          progress=False, data_identity=identity)  # fmt: skip
+
+    run({"train": {"s0": "aaaa"}}, 2)
+    assert int(run({"train": {"s0": "aaaa"}}, 3).step) == 3  # the same data resumes
+    with pytest.raises(CheckpointMismatchError, match=r"'data_identity' differs(.|\n)*bbbb"):
+        run({"train": {"s0": "bbbb"}}, 4)
+
+
 def test_metrics_jsonl_logs_each_step_once_after_a_resume(tmp_path):
     import shutil
 

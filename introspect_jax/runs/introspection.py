@@ -42,6 +42,7 @@ from introspect_jax import parallel
 from introspect_jax.artifacts import ensure_writable_dir
 from introspect_jax.configs import check_preset
 from introspect_jax.data.loader import iterate, step_batches
+from introspect_jax.data.sequence import sequence_identity
 from introspect_jax.introspection import dataset as D
 from introspect_jax.introspection import metrics as M
 from introspect_jax.introspection import model as IM
@@ -434,6 +435,10 @@ def run(
         config=cfg,
         progress=progress,
         desc="introspection",
+        data_identity={
+            split: {s.name: sequence_identity(s) for s in seqs}
+            for split, seqs in (("train", train_sequences), ("val", val_sequences))
+        },
     )
     params = jax.device_get(state.params)
 

@@ -26,8 +26,9 @@ mesh; only process 0 writes ``config.json``, TensorBoard, ``metrics.jsonl`` and 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any, ClassVar
 
 import jax
@@ -103,6 +104,7 @@ def train_loop(
     config: Config | None = None,
     progress: bool = True,
     desc: str = "train",
+    data_identity: Mapping[str, Any] | None = None,
 ) -> TrainState:
     """Trains to ``loop.total_steps``, resuming from the latest checkpoint in ``workdir``.
 
@@ -118,6 +120,9 @@ def train_loop(
         process, on the process-local copy of the (replicated) state.
       config: the experiment's whole config, saved as ``config.json`` and with every checkpoint
         (its ``model`` entry must match to resume).
+      data_identity: what the training data is (e.g. ``{sequence name: sequence_identity}``),
+        saved with every checkpoint; when given, a checkpoint made from other data is not
+        resumed (:class:`CheckpointMismatchError` naming both).
     Returns:
       The final :class:`TrainState`, replicated on the mesh (``jax.device_get`` gives NumPy).
     Raises:
@@ -130,6 +135,10 @@ def train_loop(
     parallel.local_batch_size(loop.batch_size, mesh)  # fails early, naming loop.batch_size
     main = parallel.is_main_process()
     cfg_dict = config.to_dict() if config is not None else {"loop": loop.to_dict()}
+    keys: tuple[str, ...] = ("model",)
+    if data_identity is not None:
+        cfg_dict["data_identity"] = json.loads(json.dumps(dict(data_identity)))
+        keys += ("data_identity",)
     if main:
         os.makedirs(workdir, exist_ok=True)
         with open(os.path.join(workdir, "config.json"), "w", encoding="utf-8") as f:
@@ -143,6 +152,7 @@ def train_loop(
         config=cfg_dict,
         save_every=loop.checkpoint_every,
         max_to_keep=loop.keep_checkpoints,
+        compatible_keys=keys,
     )
     start = ckpt.latest_step()
     if start is not None:
