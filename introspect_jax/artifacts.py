@@ -29,6 +29,7 @@ import errno
 import json
 import os
 import pickle
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -294,9 +295,21 @@ def ensure_writable_dir(path: str | os.PathLike, what: str = "workdir") -> Path:
     return p
 
 
+# How libraries that do not raise OSError say it (tensorstore, under orbax: "RESOURCE_EXHAUSTED:
+# ... local file "/run/ckpt/3...": ... No space left on device [os_error_code='28']").
+_STORAGE_TEXT = {
+    errno.ENOSPC: ("No space left on device", "os_error_code='28'"),
+    errno.EROFS: ("Read-only file system", "os_error_code='30'"),
+    errno.EDQUOT: ("Disk quota exceeded", "os_error_code='122'"),
+}
+_QUOTED_PATH = re.compile(r'"(/[^"]+)"')
+
+
 def storage_error(exc: BaseException) -> OSError | None:
     """The ``OSError`` behind ``exc`` (itself or in its cause/context chain, e.g. inside an
-    orbax or tensorboard error) that says the disk is full, read-only or not ours; else None."""
+    orbax or tensorboard error) that says the disk is full, read-only or not ours; an error
+    whose message says so (tensorstore's) is turned into one, naming the first path quoted in
+    it. None for any other error."""
     seen = set()
     while exc is not None and id(exc) not in seen:
         seen.add(id(exc))
@@ -304,6 +317,11 @@ def storage_error(exc: BaseException) -> OSError | None:
             isinstance(exc, OSError) and exc.errno in _STORAGE_ERRNOS
         ):
             return exc
+        text = str(exc)
+        for code, needles in _STORAGE_TEXT.items():
+            if any(n in text for n in needles):
+                path = _QUOTED_PATH.search(text)
+                return OSError(code, os.strerror(code), path.group(1) if path else None)
         exc = exc.__cause__ or exc.__context__
     return None
 
@@ -312,5 +330,5 @@ def describe_storage_error(err: OSError) -> str:
     """One line for a storage error: the file or folder, and what the system said."""
     if isinstance(err, FolderError) or err.errno is None:
         return str(err)
-    where = err.filename or "a file"
-    return f"cannot write {where}: {err.strerror or os.strerror(err.errno)} (errno {err.errno})"
+    where = err.filename or "a file or folder of the run"
+    return f"{where}: {err.strerror or os.strerror(err.errno)} (errno {err.errno})"

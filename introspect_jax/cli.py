@@ -167,13 +167,15 @@ def setup(
     return args, cfg, workdir
 
 
-def main_guard(main: Callable[[], Any]) -> int:
+def main_guard(main: Callable[[], Any], *, quiet_shutdown: bool = True) -> int:
     """Runs a script's ``main()`` and returns its exit status (``main``'s int, else 0).
 
     A full disk, a read-only folder or a permission error anywhere in the run (found in the
     exception's cause chain, e.g. inside an orbax error) is printed as one line on stderr,
-    ``error: cannot write <file>: No space left on device (errno 28)``, and gives status 1;
-    every other error propagates with its traceback.
+    ``error: <file>: No space left on device (errno 28)``, and gives status 1;
+    every other error propagates with its traceback. With ``quiet_shutdown`` the background
+    writers' own complaints while the interpreter shuts down (TensorBoard's flush, orbax's
+    threads, which meet the same full disk) are not printed after that line.
     """
     try:
         result = main()
@@ -181,6 +183,11 @@ def main_guard(main: Callable[[], Any]) -> int:
         err = storage_error(e)
         if err is None:
             raise
-        print(f"error: {describe_storage_error(err)}", file=sys.stderr)
+        print(f"error: {describe_storage_error(err)}", file=sys.stderr, flush=True)
+        if quiet_shutdown:
+            import threading
+
+            sys.unraisablehook = lambda *_: None  # "Exception ignored in atexit callback"
+            threading.excepthook = lambda *_: None
         return 1
     return result if isinstance(result, int) and not isinstance(result, bool) else 0

@@ -77,15 +77,23 @@ def test_malicious_weight_pickle_is_refused_and_runs_nothing(tmp_path, which):
     assert not (tmp_path / "PWNED").exists(), "the pickle's command ran"
 
 
-def test_malicious_weights_through_the_scripts_run_nothing(tmp_path, capsys):
+@pytest.mark.parametrize(
+    "script, flag",
+    [("train_two_stack", ["--set", "spatial_weights={}"]), ("train_introspection", ["--imagenet-weights", "{}"])],
+)  # fmt: skip
+def test_malicious_weights_through_the_scripts_run_nothing(tmp_path, script, flag):
     from test_experiments import _load
 
     npy, _ = _evil_files(tmp_path)
-    mod = _load("train_two_stack")
+    mod = _load(script)
     argv = ["--config", "smoke", "--workdir", str(tmp_path / "run"), "--no-progress"]
+    argv += [f.format(npy) for f in flag]
+    if script == "train_introspection":
+        argv += ["--data-root", str(tmp_path / "data"), "--no-temporal-weights"]
     with pytest.raises(W.WeightFileError, match=r"bvlc_alexnet\.npy.*posix\.system"):
-        mod.main([*argv, "--set", f"spatial_weights={npy}"])
+        mod.main(argv)
     assert not (tmp_path / "PWNED").exists()
+    assert not (tmp_path / "data").exists()  # refused before the data stages
 
 
 def test_a_reconstruct_of_another_class_is_refused(tmp_path):
@@ -225,6 +233,19 @@ def test_flow_store_is_redone_for_other_data_or_settings(tmp_path, capsys):
     assert rep.skipped == ["v"]
 
 
+def test_video_identity_follows_the_bytes_not_the_name_or_time(tmp_path):
+    from introspect_jax.data.flow_store import video_identity
+
+    rng = np.random.default_rng(0)
+    data = rng.integers(0, 256, 100_000, dtype=np.uint8).tobytes()
+    a, b, c = tmp_path / "a.avi", tmp_path / "b.avi", tmp_path / "c.avi"
+    a.write_bytes(data)
+    b.write_bytes(data)  # a copy, written later
+    c.write_bytes(data[:50] + b"x" + data[51:])  # one byte of the header changed
+    assert video_identity(a) == video_identity(b) != video_identity(c)
+    assert video_identity(tmp_path / "missing.avi") == "missing"
+
+
 def test_world_dataset_rewrites_sequences_written_with_other_settings(tmp_path, capsys):
     from introspect_jax.data.formats import read_sequence
     from introspect_jax.world.dataset import DatasetConfig, write_dataset
@@ -330,15 +351,48 @@ def test_a_full_disk_is_one_line_naming_the_file(capsys):
         except OSError as e:
             raise RuntimeError("orbax: 1,300 lines of traceback") from e
 
-    assert cli.main_guard(main) == 1
+    assert cli.main_guard(main, quiet_shutdown=False) == 1
     err = capsys.readouterr().err.strip()
-    assert err == ("error: cannot write /runs/x/ckpt/4/state: No space left on device (errno 28)")
+    assert err == "error: /runs/x/ckpt/4/state: No space left on device (errno 28)"
 
     def other():
         raise KeyError("not a storage error")
 
     with pytest.raises(KeyError):
         cli.main_guard(other)
+
+
+def test_orbax_full_disk_message_is_one_line_naming_the_file(capsys):
+    """What orbax (tensorstore) raised on a full tmpfs here, ENOSPC only in its text."""
+    msg = (
+        'RESOURCE_EXHAUSTED: Error writing local file "/w/run/ckpt/3.orbax-checkpoint-tmp/'
+        'state/_sharding": Failed to write 15531 bytes to file 12: No space left on device '
+        "[os_error_code='28']"
+    )
+
+    def main():
+        raise ValueError(msg)
+
+    assert cli.main_guard(main, quiet_shutdown=False) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        "error: /w/run/ckpt/3.orbax-checkpoint-tmp/state/_sharding: No space left on device "
+        "(errno 28)"
+    )
+
+
+def test_a_checkpoint_that_cannot_fit_stops_before_writing(tmp_path, monkeypatch):
+    import shutil as sh
+
+    from introspect_jax.train import checkpoint as C
+
+    _linear_run(tmp_path, 2)
+    real = sh.disk_usage
+    monkeypatch.setattr(C.shutil, "disk_usage", lambda p: real(p)._replace(free=1000))
+    with pytest.raises(FolderError, match=r"ckpt: no space left on device .* step 2 is intact"):
+        _linear_run(tmp_path, 4)
+    monkeypatch.setattr(C.shutil, "disk_usage", real)
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["2"]
 
 
 def _linear_run(workdir, total, ckpt_every=2):

@@ -9,7 +9,7 @@ extension>/flow_x_00001.jpg ...`` and a completion marker written last.
 Resume: a video whose folder holds a valid marker made from the same input with the same
 settings is skipped; a folder without one (the run was killed while writing it) is emptied and
 redone. The marker records the input's identity (a video: its size and a SHA-256 of its first
-and last MiB; a sequence: :func:`~introspect_jax.data.sequence.sequence_identity`) and the
+and last 16 KiB; a sequence: :func:`~introspect_jax.data.sequence.sequence_identity`) and the
 extraction settings; a folder made from other data under the same name, or with other settings
 (``workers`` and ``batch_size`` aside, which do not change the flow), is reported in one line and
 redone, never reused. A video that cannot be decoded (or has fewer
@@ -123,9 +123,10 @@ class _Source:
         return sequence_identity(self.seq) if self.seq is not None else video_identity(self.path)
 
 
-def video_identity(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+def video_identity(path: str | os.PathLike, chunk: int = 1 << 14) -> str:
     """A video file's identity: SHA-256 (16 hex digits) of its size and its first and last
-    ``chunk`` bytes (content, not name or time: a copy keeps it, a re-encode changes it).
+    ``chunk`` bytes (16 KiB: the container header and index; content, not name or time: a copy
+    keeps it, a re-encode changes it).
     A missing file gives ``"missing"`` (its decoding then fails and is reported)."""
     try:
         size = os.path.getsize(path)

@@ -164,15 +164,15 @@ def temporal_source(path: str, preset_name: str, *, disabled: bool = False) -> t
     return "", False
 
 
-def make_init_fn(cfg, model, *, imagenet_weights="", imagenet_layout="caffe", temporal=None):
-    """``key -> params``: the network (spatial conv1-5 from ``imagenet_weights`` and the
-    temporal stack from ``temporal`` when given) and, in joint mode, zero regressors."""
+def make_init_fn(
+    cfg, model, *, imagenet_weights="", imagenet_layout="caffe", temporal=None, spatial=None
+):
+    """``key -> params``: the network (spatial conv1-5 from ``imagenet_weights``, or the
+    already loaded ``spatial`` stack, and the temporal stack from ``temporal`` when given) and,
+    in joint mode, zero regressors."""
     s, L = cfg.model.image_size, cfg.model.flow_length
-    spatial = (
-        load_spatial_stack(imagenet_weights, imagenet_layout, cfg.model)
-        if imagenet_weights
-        else None
-    )
+    if imagenet_weights and spatial is None:
+        spatial = load_spatial_stack(imagenet_weights, imagenet_layout, cfg.model)
     dim = cfg.model.feature_dim
     systems = cfg.data.systems
 
@@ -340,6 +340,10 @@ def run(
     parallel.local_batch_size(cfg.loop.batch_size)  # divisible, before the data stages
     if (train_sequences is None) != (val_sequences is None):
         raise ValueError("give both train_sequences and val_sequences, or neither")
+    spatial = None
+    if imagenet_weights:  # read (and checked: nothing in it runs) before the data stages
+        cfg = cfg.replace(normalisation=imagenet_layout)
+        spatial = load_spatial_stack(imagenet_weights, imagenet_layout, cfg.model)
     if train_sequences is None:
         data_dir = forest.folder(cfg.forest) if data_dir is None else data_dir
         train_sequences, val_sequences = forest.builtin_sequences(
@@ -347,8 +351,6 @@ def run(
         )
     if not train_sequences or not val_sequences:
         raise ValueError("need at least one training and one validation sequence")
-    if imagenet_weights:
-        cfg = cfg.replace(normalisation=imagenet_layout)
     systems = cfg.data.systems
     cfg = cfg.replace(
         model=cfg.model.replace(num_classes=len(systems) * cfg.num_bins),
@@ -405,13 +407,7 @@ def run(
         epsilon=cfg.epsilon,
         hinge_weight=cfg.hinge_weight,
     )
-    init_fn = make_init_fn(
-        cfg,
-        model,
-        imagenet_weights=imagenet_weights,
-        imagenet_layout=imagenet_layout,
-        temporal=temporal,
-    )
+    init_fn = make_init_fn(cfg, model, temporal=temporal, spatial=spatial)
     sampler = RandomFrames(train_reader, cfg.loop.seed, flip=cfg.flip)
 
     def batches(start: int):  # this process's rows of every global batch

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -30,6 +31,7 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
+from introspect_jax.artifacts import FolderError
 from introspect_jax.configs import Config
 
 
@@ -97,10 +99,28 @@ class Checkpointer:
             return False
         if step in self._mngr.all_steps():
             return False
+        self._check_space(state)
         args = ocp.args.Composite(
             state=ocp.args.StandardSave(state), config=ocp.args.JsonSave(self.config)
         )
         return bool(self._mngr.save(step, args=args, force=True))
+
+    def _check_space(self, state: Any) -> None:
+        """A full disk is said before orbax starts writing (one line, and the last checkpoint
+        is untouched): raises :class:`~introspect_jax.artifacts.FolderError` when the folder
+        has less room than the state's size plus a fifth and 1 MiB."""
+        need = sum(int(getattr(x, "nbytes", 0)) for x in jax.tree.leaves(state))
+        try:
+            free = shutil.disk_usage(self.directory).free
+        except OSError:
+            return
+        if free < 1.2 * need + (1 << 20):
+            last = self.latest_step()
+            kept = f"; the checkpoint of step {last} is intact" if last is not None else ""
+            raise FolderError(
+                f"{self.directory}: no space left on device for a checkpoint (about "
+                f"{need / 1e6:.1f} MB needed, {free / 1e6:.1f} MB free){kept}"
+            )
 
     def saved_config(self, step: int | None = None) -> dict[str, Any]:
         step = self._resolve(step)
