@@ -42,7 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     source = args.input or None
     if args.sequences:
         try:
-            source = open_sequences(args.sequences, skip_bad=args.skip_bad)
+            source = open_sequences(  # flow needs no poses
+                args.sequences, skip_bad=args.skip_bad, require_groundtruth=False
+            )
         except (FileNotFoundError, ValueError) as e:
             parser.error(f"--sequences: {e}")
     if not workdir:

@@ -22,7 +22,9 @@ from introspect_jax.runs import online
 def main(argv: list[str] | None = None) -> dict:
     parser = make_parser(__doc__, data=True)
     parser.add_argument("--sequence", default="", help="a sequence folder (default: first val one)")
-    args, cfg, workdir = setup(parser, argv, online.Config, online.preset, "introspection")
+    args, cfg, workdir = setup(
+        parser, argv, online.Config, online.preset, "introspection", writes=False
+    )
     try:
         out = online.run(
             cfg,

@@ -158,24 +158,81 @@ class UnsafePickleError(ArtifactError):
     the refused class); nothing it holds was run."""
 
 
-def _reconstruct(cls, *args):
-    if cls is not np.ndarray:
-        raise pickle.UnpicklingError(f"array reconstruction of {cls!r} (only numpy.ndarray)")
-    return np.ndarray.__new__(np.ndarray, *args)
+class _Refused(pickle.UnpicklingError):
+    """Something the restricted unpickler does not build (becomes an UnsafePickleError)."""
+
+
+class _NdarrayName:
+    """What ``numpy.ndarray`` resolves to: a name ``_reconstruct`` accepts, not the class (a
+    pickle calling ``numpy.ndarray(shape, object, buffer)`` itself builds an object array from
+    raw bytes, forged pointers)."""
+
+    def __call__(self, *args, **kwargs):
+        raise _Refused("a direct call of numpy.ndarray")
+
+
+_NDARRAY = _NdarrayName()
+
+
+def _reconstruct(cls, shape=None, typecode=None, *rest):
+    # numpy writes exactly _reconstruct(ndarray, (0,), b"b") and then BUILDs the array's state
+    # (whose dtype comes through _dtype); any other form (a buffer, another class) is refused.
+    if cls is not _NDARRAY:
+        raise _Refused(f"array reconstruction of {cls!r} (only numpy.ndarray)")
+    if rest or typecode not in (b"b", "b") or not isinstance(shape, tuple):
+        raise _Refused("numpy array reconstruction other than numpy's own (0,), b'b'")
+    if not all(isinstance(n, int) and 0 <= n < 2**31 for n in shape):
+        raise _Refused(f"numpy array reconstruction of shape {shape!r}")
+    return np.ndarray.__new__(np.ndarray, shape, "b")
 
 
 def _latin1(text, encoding="latin1"):
     # Python 3 writes bytes into a protocol-2 pickle as _codecs.encode(text, "latin1").
     if str(encoding).lower().replace("-", "") != "latin1" or not isinstance(text, str):
-        raise pickle.UnpicklingError(f"_codecs.encode with encoding {encoding!r}")
+        raise _Refused(f"_codecs.encode with encoding {encoding!r}")
     return text.encode("latin1")
+
+
+def _dtype(spec, align=False, copy=False):
+    # numpy pickles a dtype as numpy.dtype(spec, align, copy) plus a BUILD of its state. The
+    # real dtype would be built afresh (copy) and then take any state, including flags that
+    # turn an object dtype into a "plain" one (a forged pointer array). Only a plain spec
+    # string is admitted, and numpy's own shared instance is returned (its state is fixed).
+    if not isinstance(spec, str):
+        raise _Refused(f"numpy.dtype of {type(spec).__name__} {spec!r}")
+    d = np.dtype(spec)
+    if d.kind not in "biufcO" or d.fields is not None or d.subdtype is not None:
+        raise _Refused(f"numpy.dtype {spec!r} (plain numbers and objects only)")
+    if d is not np.dtype(d.str):  # not a shared instance: e.g. a byte order not native
+        raise _Refused(f"numpy.dtype {spec!r} (native byte order only)")
+    return d
+
+
+def _check_plain(obj, path: str, depth: int = 0) -> None:
+    """Refuses arrays whose dtype is not a plain one (a second guard behind ``_dtype``)."""
+    if depth > 64:
+        raise UnsafePickleError(f"{path}: nesting deeper than 64")
+    if isinstance(obj, np.ndarray | np.generic):
+        d = obj.dtype
+        if d.fields is not None or d.subdtype is not None or d.hasobject != (d.kind == "O"):
+            raise UnsafePickleError(f"{path}: an array of a forged dtype {d!r}")
+        if d.kind == "O" and isinstance(obj, np.ndarray):
+            for x in obj.flat:
+                _check_plain(x, path, depth + 1)
+    elif isinstance(obj, Mapping):
+        for k, v in obj.items():
+            _check_plain(k, path, depth + 1)
+            _check_plain(v, path, depth + 1)
+    elif isinstance(obj, list | tuple):
+        for v in obj:
+            _check_plain(v, path, depth + 1)
 
 
 def _scalar(dtype, *args):
     from numpy._core.multiarray import scalar
 
     if not isinstance(dtype, np.dtype) or dtype.hasobject:
-        raise pickle.UnpicklingError(f"numpy scalar of dtype {dtype!r}")
+        raise _Refused(f"numpy scalar of dtype {dtype!r}")
     return scalar(dtype, *args)
 
 
@@ -188,8 +245,8 @@ _SAFE_GLOBALS = {
         for m in ("numpy.core.multiarray", "numpy._core.multiarray")
     },
     **{(m, "scalar"): _scalar for m in ("numpy.core.multiarray", "numpy._core.multiarray")},
-    ("numpy", "ndarray"): np.ndarray,
-    ("numpy", "dtype"): np.dtype,
+    ("numpy", "ndarray"): _NDARRAY,
+    ("numpy", "dtype"): _dtype,
     ("_codecs", "encode"): _latin1,
     ("collections", "OrderedDict"): dict,
 }
@@ -245,9 +302,15 @@ def load_data_pickle(path: str | os.PathLike) -> Any:
                     return np.load(f, allow_pickle=False)
             else:
                 f.seek(0)
-            return _DataUnpickler(f, path).load()
+            obj = _DataUnpickler(f, path).load()
+        _check_plain(obj, path)
+        return obj
     except ArtifactError:
         raise
+    except _Refused as e:
+        raise UnsafePickleError(
+            f"{path}: refused to build {e} (nothing in the file was run)"
+        ) from e
     except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError) as e:
         raise ArtifactError(f"{path}: not a readable pickle of arrays ({e})") from e
 
@@ -313,16 +376,18 @@ def storage_error(exc: BaseException) -> OSError | None:
     seen = set()
     while exc is not None and id(exc) not in seen:
         seen.add(id(exc))
-        if isinstance(exc, FolderError) or (
-            isinstance(exc, OSError) and exc.errno in _STORAGE_ERRNOS
-        ):
+        if isinstance(exc, FolderError):
             return exc
+        if isinstance(exc, OSError) and exc.errno in _STORAGE_ERRNOS:
+            # A permission error is about our files only when it names one (not a socket).
+            if exc.errno not in (errno.EACCES, errno.EPERM) or exc.filename:
+                return exc
         text = str(exc)
         for code, needles in _STORAGE_TEXT.items():
             if any(n in text for n in needles):
                 path = _QUOTED_PATH.search(text)
                 return OSError(code, os.strerror(code), path.group(1) if path else None)
-        exc = exc.__cause__ or exc.__context__
+        exc = exc.__cause__ or (None if exc.__suppress_context__ else exc.__context__)
     return None
 
 

@@ -146,6 +146,8 @@ def setup(
     cls: type[C],
     preset_fn: Callable[[str], C],
     experiment: str | None,
+    *,
+    writes: bool = True,
 ) -> tuple[argparse.Namespace, C, str]:
     """Parses ``argv``, joins the processes, resolves the config and the run folder.
 
@@ -153,14 +155,14 @@ def setup(
       ``(args, cfg, workdir)``; ``workdir`` is ``--workdir`` or
       :func:`default_workdir(experiment, preset) <default_workdir>` (checked to be writable),
       or ``""`` when ``experiment`` is None and no ``--workdir`` was given (the script picks
-      its own default).
+      its own default). ``writes=False``: the folder is a run to read (not created here).
     """
     args = parser.parse_args(argv)
     init_distributed(args)  # several processes: before any JAX work
     cfg = resolve_config(args, cls, preset_fn)
     workdir = args.workdir or (default_workdir(experiment, args.preset) if experiment else "")
     try:
-        if workdir:
+        if workdir and writes:
             ensure_writable_dir(workdir, "--workdir")
     except FolderError as e:
         raise SystemExit(f"error: {e}") from None

@@ -10,7 +10,8 @@ Every config checks itself when it is built (:class:`Config` runs the checks bef
 subclass's own ``__post_init__``), so a bad value stops a run before any work starts, with the
 field named:
 
-* **type**: each field against its annotation: ``int`` (not ``bool``, not ``2.5``), ``float``
+* **type**: each field against its annotation (after the lossless conversions: a list for a
+  tuple field, NumPy integers and floats): ``int`` (not ``bool``, not ``2.5``), ``float``
   (an ``int`` is accepted; NaN is not), ``bool``, ``str``, ``Literal``, ``X | None``,
   ``tuple[X, ...]`` / ``tuple[X, Y]`` element by element, nested configs, mappings;
 * **range**: a class's ``RANGES`` maps field names to a range, ``">= 1"``, ``"> 0"``,
@@ -28,7 +29,9 @@ import dataclasses
 import functools
 import json
 import math
+import numbers
 import re
+import sys
 import types
 import typing
 from collections.abc import Mapping
@@ -70,6 +73,8 @@ class ConfigError(ValueError):
 
 
 def _type_name(tp: Any) -> str:
+    if typing.get_origin(tp) is not None or isinstance(tp, types.UnionType):
+        return str(tp).replace("typing.", "")
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
 
 
@@ -110,6 +115,39 @@ def _type_ok(tp: Any, value: Any) -> bool:
     if isinstance(tp, type):
         return isinstance(value, tp)
     return True
+
+
+def _coerce(tp: Any, value: Any) -> Any:
+    """The lossless conversions a config accepts before checking: a list (or tuple) for a
+    tuple field becomes a tuple (element by element), a NumPy integer an ``int`` and a NumPy
+    float a ``float``; anything else is returned as it is."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None:
+            return None
+        for arg in typing.get_args(tp):
+            c = _coerce(arg, value)
+            if _type_ok(arg, c):
+                return c
+        return value
+    if (origin is tuple or tp is tuple) and isinstance(value, list | tuple):
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(args[0], v) for v in value)
+        if args and len(args) == len(value):
+            return tuple(map(_coerce, args, value))
+        return tuple(value)
+    if tp is int and isinstance(value, numbers.Integral) and not isinstance(value, bool):
+        return int(value)
+    if tp is float and isinstance(value, _np_floating()):
+        return float(value)
+    return value
+
+
+def _np_floating() -> tuple[type, ...]:
+    """NumPy's float scalar types when NumPy is imported (configs do not import it)."""
+    np = sys.modules.get("numpy")
+    return (np.floating,) if np is not None else ()
 
 
 _RANGE = re.compile(r"^\s*(?:(>=|>|<=|<)\s*(\S+)|([\[(])\s*([^,]+),\s*([^\])]+)([\])]))\s*$")
@@ -161,6 +199,10 @@ def validate(cfg: Config) -> None:
     for f in dataclasses.fields(cfg):  # type: ignore[arg-type]
         value = getattr(cfg, f.name)
         tp = hints.get(f.name, Any)
+        coerced = _coerce(tp, value)
+        if coerced is not value:
+            object.__setattr__(cfg, f.name, coerced)  # frozen: set once, while being built
+            value = coerced
         if not _type_ok(tp, value):
             raise ConfigError(
                 f"{cls.__name__}.{f.name}: expected {_type_name(tp)}, got {value!r} "

@@ -107,6 +107,62 @@ def test_a_reconstruct_of_another_class_is_refused(tmp_path):
         load_data_pickle(p)
 
 
+class _ForgedDtype:
+    """numpy.dtype("O8") given a state whose flags say "no objects" (a review's bypass)."""
+
+    def __reduce__(self):
+        return (np.dtype, ("O8", False, True), (3, "|", None, None, None, -1, -1, 0))
+
+
+class _ForgedStruct:
+    def __reduce__(self):
+        fields = {"a": (np.dtype("O"), 0)}
+        return (np.dtype, ("V8", False, True), (3, "|", None, ("a",), fields, 8, 1, 0))
+
+
+class _PointerArray:
+    """An object array whose pointers are the file's bytes: a crash or worse when read."""
+
+    def __init__(self, dtype, via_reconstruct=False):
+        self.dtype, self.via = dtype, via_reconstruct
+
+    def __reduce__(self):
+        if self.via:
+            return (np._core.multiarray._reconstruct, (np.ndarray, (1,), self.dtype, b"A" * 8))
+        return (np.ndarray, ((1,), self.dtype, b"A" * 8))
+
+
+_LOAD_ONE = """
+import sys
+from introspect_jax.artifacts import UnsafePickleError, load_data_pickle
+try:
+    load_data_pickle(sys.argv[1])
+except UnsafePickleError as e:
+    print("REFUSED", e)
+"""
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        _PointerArray(_ForgedDtype()),
+        _PointerArray(_ForgedStruct()),
+        _PointerArray(np.dtype("O")),
+        _PointerArray(np.dtype("O"), via_reconstruct=True),
+    ],
+    ids=["forged_flags", "forged_struct", "object_buffer", "reconstruct_buffer"],
+)
+def test_forged_arrays_are_refused_without_touching_memory(tmp_path, payload):
+    """In a subprocess, so that a crash fails the test instead of the test run."""
+    path = tmp_path / "w.pkl"
+    path.write_bytes(pickle.dumps({"conv1": [payload, payload]}, protocol=3))
+    r = subprocess.run(
+        [sys.executable, "-c", _LOAD_ONE, str(path)], capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 0, f"the loader crashed (rc {r.returncode}): {r.stderr[-500:]}"
+    assert r.stdout.startswith("REFUSED") and "w.pkl" in r.stdout, r.stdout + r.stderr
+
+
 def _caffe_layout(tmp_path):
     cfg = A.StackConfig(layout="caffe", width=0.25, fc_dim=32)
     abstract = A.abstract_stack_params(cfg, 3, 67)
@@ -460,8 +516,9 @@ _run({workdir!r}, 100000, ckpt_every=1)
 
 
 def test_kill_9_during_checkpointing_then_resume_gives_the_same_parameters(tmp_path):
-    """Checkpoints every step, killed with SIGKILL while saving (the fourth step folder has
-    appeared, or orbax's temporary one); the resumed run ends where an uninterrupted one does."""
+    """Checkpoints every step, killed with SIGKILL while orbax's temporary folder of a step is
+    on disk (after three finished steps); the resumed run ends where an uninterrupted one
+    does."""
     work = tmp_path / "killed"
     script = tmp_path / "train.py"
     script.write_text(_KILL_SCRIPT.format(tests=str(TESTS), workdir=str(work)))
@@ -469,13 +526,18 @@ def test_kill_9_during_checkpointing_then_resume_gives_the_same_parameters(tmp_p
     proc = subprocess.Popen([sys.executable, str(script)], env=env, cwd=str(ROOT))
     deadline = time.monotonic() + 120
     try:
+        saving = False
         while time.monotonic() < deadline and proc.poll() is None:
             ckpt = work / "ckpt"
-            if ckpt.is_dir() and len([p for p in ckpt.iterdir() if p.name[:1].isdigit()]) >= 4:
+            names = [p.name for p in ckpt.iterdir()] if ckpt.is_dir() else []
+            done = [n for n in names if n.isdigit()]
+            saving = any("orbax-checkpoint-tmp" in n for n in names)
+            if len(done) >= 3 and saving:  # a step being written: kill now
                 break
-            time.sleep(0.005)
+            time.sleep(0.002)
         assert proc.poll() is None, "the training process ended before it was killed"
         os.kill(proc.pid, signal.SIGKILL)
+        assert saving, "no checkpoint was being written when the process was killed"
     finally:
         proc.wait(30)
     steps = sorted(int(p.name) for p in (work / "ckpt").iterdir() if p.name.isdigit())
@@ -529,6 +591,41 @@ def test_configs_check_types_and_ranges_when_built():
     with pytest.raises(ConfigError, match=r"ExtractConfig\.size: must be >= 1"):
         ExtractConfig(size=(0, 5))
     assert OptimConfig(learning_rate=1).learning_rate == 1  # an int is a float
+
+
+def test_configs_convert_what_is_lossless_and_keep_documented_zeros():
+    from introspect_jax.models.alexnet import TwoStackConfig
+    from introspect_jax.perception.depth_cnn import DepthCNNConfig
+
+    assert DepthCNNConfig(internal_size=[80, 60]).internal_size == (80, 60)  # a list
+    steps = LoopConfig(total_steps=np.int64(5)).total_steps
+    assert steps == 5 and type(steps) is int  # JSON-able
+    assert type(OptimConfig(learning_rate=np.float32(0.5)).learning_rate) is float
+    assert TwoStackConfig(num_classes=0).num_classes == 0  # 0 = no head (documented)
+    with pytest.raises(ConfigError, match=r"expected tuple\[int, int\], got \(80,\)"):
+        DepthCNNConfig(internal_size=(80,))
+
+
+def test_pretraining_checkpoints_are_keyed_by_the_split():
+    from introspect_jax.runs.pretrain import _split_identity
+
+    a = {"ucf101": ([("a/v1.avi", 0)], [("a/v2.avi", 0)], ["a"])}
+    b = {"ucf101": ([("a/v2.avi", 0)], [("a/v1.avi", 0)], ["a"])}  # train and test swapped
+    assert _split_identity(a) == _split_identity(a) != _split_identity(b)
+
+
+def test_only_storage_errors_become_one_line():
+    from introspect_jax.artifacts import storage_error
+
+    try:
+        try:
+            raise PermissionError(errno.EACCES, "Permission denied", "/run/ckpt")
+        except PermissionError:
+            raise ValueError("a bug while handling it") from None
+    except ValueError as e:
+        assert storage_error(e) is None  # the context was suppressed: not about storage
+    assert storage_error(PermissionError(errno.EACCES, "Permission denied")) is None  # no file
+    assert storage_error(PermissionError(errno.EACCES, "Permission denied", "/x")) is not None
 
 
 def test_batch_size_is_checked_before_the_data_stages(tmp_path):

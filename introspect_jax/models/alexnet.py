@@ -114,7 +114,7 @@ class TwoStackConfig(Config):
         "image_size": ">= 1",
         "flow_length": ">= 1",
         "feature_dim": ">= 1",
-        "num_classes": ">= 1",
+        "num_classes": ">= 0",
         "fc8_dropout": "[0, 1)",
     }
 

@@ -23,6 +23,8 @@ from tqdm.auto import tqdm
 
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.data.formats import open_sequence
+from introspect_jax.data.sequence import sequence_identity
+from introspect_jax.introspection import dataset as D
 from introspect_jax.introspection.online import Introspector, describe
 from introspect_jax.runs import DATA_ROOT, forest
 
@@ -76,7 +78,7 @@ def run(
     run_dir = Path(workdir)
     intro = Introspector.load(run_dir, system=cfg.system or None, threshold=cfg.threshold)
     seq_path = Path(sequence) if sequence else default_sequence(intro, data_root)
-    seq = open_sequence(seq_path)
+    seq = open_sequence(seq_path, require_groundtruth=False)  # scores need no poses
     print(describe(intro), flush=True)
     n = len(seq) if not cfg.max_frames else min(len(seq), cfg.max_frames)
     scores, alerts, times = [], [], []
@@ -89,9 +91,10 @@ def run(
             alerts.append(i)
     target = None
     cache = run_dir / "cache" / "targets" / intro.system / f"{seq.name}.npz"
-    if cache.is_file():
-        with np.load(cache) as z:
-            target = z["failure"][:n]
+    if cache.is_file():  # the run's target of this sequence, if it was made from these data
+        t, meta = D.load_targets(cache)
+        if meta.get("sequence_id") == sequence_identity(seq):
+            target = t["failure"][:n]
     out = {
         "sequence": str(seq_path),
         "system": intro.system,

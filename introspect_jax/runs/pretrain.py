@@ -31,6 +31,7 @@ process evaluates on its copy of the parameters, and process 0 writes the output
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import sys
@@ -329,6 +330,16 @@ def load_splits(name: str, paths: DatasetPaths, split: int):
     return loader(paths.splits, split, video_root=paths.videos)
 
 
+def _split_identity(splits) -> dict[str, str]:
+    """``{dataset: hash}`` of each dataset's train and test lists and class names (the split
+    and the videos it names); a checkpoint is not resumed on another split or dataset."""
+    out = {}
+    for name, (train, test, classes) in sorted(splits.items()):
+        blob = json.dumps([list(map(list, train)), list(map(list, test)), list(classes)])
+        out[name] = hashlib.sha256(blob.encode()).hexdigest()[:16]
+    return out
+
+
 def builtin_paths(data_root: str | os.PathLike, cfg: PretrainConfig, *, progress=True):
     """Writes (or reuses) the built-in action dataset; its :class:`DatasetPaths` per dataset.
 
@@ -445,6 +456,7 @@ def run(
         config=cfg,
         progress=progress,
         desc="pretrain",
+        data_identity=_split_identity(splits),
     )
     last_eval = eval_fn.final(state)
     chance = {f"{n}/chance_top1": 1.0 / c for n, c in heads}

@@ -109,12 +109,17 @@ class Checkpointer:
         """A full disk is said before orbax starts writing (one line, and the last checkpoint
         is untouched): raises :class:`~introspect_jax.artifacts.FolderError` when the folder
         has less room than the state's size plus a fifth and 1 MiB."""
+        from introspect_jax import parallel
+
         need = sum(int(getattr(x, "nbytes", 0)) for x in jax.tree.leaves(state))
         try:
             free = shutil.disk_usage(self.directory).free
         except OSError:
-            return
-        if free < 1.2 * need + (1 << 20):
+            free = None
+        # Every process decides alike (one short of room stops them all, none hangs in orbax).
+        frees = [f for f in parallel.gather_objects(free) if f is not None]
+        free = min(frees) if frees else None
+        if free is not None and free < 1.2 * need + (1 << 20):
             last = self.latest_step()
             kept = f"; the checkpoint of step {last} is intact" if last is not None else ""
             raise FolderError(
@@ -206,12 +211,22 @@ class Checkpointer:
         steps = sorted(self.all_steps(), reverse=True)
         if not steps:
             self._resolve(None)  # raises FileNotFoundError naming the folder
+        from introspect_jax import parallel
+
         damaged: list[str] = []
         for s in steps:
-            try:
-                state = self._restore_step(abstract_state, s)
-            except DamagedCheckpointError as e:
-                damaged.append(str(e))
+            err = None
+            for _ in range(2):  # a second try: a passing read error is not damage
+                try:
+                    state = self._restore_step(abstract_state, s)
+                    err = None
+                    break
+                except DamagedCheckpointError as e:
+                    err = str(e)
+            # Every process acts alike: the step is damaged when any process cannot read it.
+            errs = [e for e in parallel.gather_objects(err) if e]
+            if errs:
+                damaged.append(errs[0])
                 continue
             if damaged:
                 for d in steps[: len(damaged)]:

@@ -45,8 +45,8 @@ class MetricsWriter:
             os.makedirs(workdir, exist_ok=True)
             # A resumed run repeats the steps after its checkpoint: drop what was logged for
             # them (TensorBoard's purge_step, and the same for metrics.jsonl).
-            purge = initial_step + 1 if initial_step > 0 else None
-            self._tb = SummaryWriter(os.path.join(workdir, "tb"), purge_step=purge)
+            # (A run killed before its first checkpoint starts again at 0: all of it goes.)
+            self._tb = SummaryWriter(os.path.join(workdir, "tb"), purge_step=initial_step + 1)
             jsonl = os.path.join(workdir, "metrics.jsonl")
             _keep_steps_up_to(jsonl, initial_step)
             self._jsonl = open(jsonl, "a", encoding="utf-8")  # noqa: SIM115

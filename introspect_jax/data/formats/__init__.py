@@ -174,7 +174,7 @@ def _one_line(e: Exception) -> str:
 
 
 def open_sequences(
-    paths: Iterable[str | os.PathLike], *, skip_bad: bool = False
+    paths: Iterable[str | os.PathLike], *, skip_bad: bool = False, **reader_kwargs
 ) -> OpenedSequences:
     """Opens sequences on disk (e.g. for the flow extractor or training).
 
@@ -184,6 +184,8 @@ def open_sequences(
         :data:`SEQUENCE_MARKERS`, are ignored).
       skip_bad: skip a sequence folder that fails to open, printing ``skipped <path>: <error>``
         on stderr, instead of raising.
+      **reader_kwargs: passed to the TUM and KITTI readers (:func:`open_sequence`), e.g.
+        ``require_groundtruth=False`` where poses are not needed (flow extraction).
     Returns:
       the sequences in order (a parent's subfolders sorted by name), as an
       :class:`OpenedSequences` list whose ``skipped`` holds ``(folder, error)`` of each folder
@@ -199,7 +201,7 @@ def open_sequences(
 
     def attempt(folder: Path) -> Exception | None:
         try:
-            out.append(open_sequence(folder))
+            out.append(open_sequence(folder, **reader_kwargs))
         except (OSError, ValueError) as e:
             if skip_bad:
                 out.skipped.append((folder, e))
