@@ -10,6 +10,13 @@ Pairs with exact ground truth:
     camera effects), ground truth from the rendered depth and the poses (sky: rotation only);
     occluded pixels (depth test failed) are left out of the error.
 
+Real pairs: the Middlebury "other" training pairs RubberWhale, Hydrangea, Dimetrodon and Venus
+(``frame10.png`` -> ``frame11.png``, ground truth ``flow10.flo`` read with the project's
+``introspect_jax.flow.codec.read_flo``; components >= 1e9 are unknown and left out), read in
+place from ``../shared/data/middlebury_flow`` (``--middlebury DIR``), at full size, grey by
+``introspect_jax.image.rgb_to_grey``; EPE and the fraction of known pixels with EPE > 3 px.
+Skipped with a message when the folder is absent.
+
 Methods: ours (``introspect_jax.flow.tvl1``, jitted, default config), OpenCV DIS (medium) and
 Farneback (base wheel), scikit-image ``optical_flow_tvl1`` (defaults), and OpenCV-contrib
 ``DualTVL1`` at its defaults and with scaleStep 0.5 when ``cv2.optflow`` is importable here or
@@ -24,6 +31,7 @@ after a warm-up (compilation excluded), wall clock, this machine.
   python benchmarks/flow.py                       # everything available
   python benchmarks/flow.py --contrib-path /tmp/cvcontrib --image docs/images/flow_pairs.png
   python benchmarks/flow.py --sweep               # TV-L1 settings, EPE vs time (defaults)
+  python benchmarks/flow.py --only-middlebury     # the real Middlebury pairs alone
 """
 
 from __future__ import annotations
@@ -42,10 +50,15 @@ import jax
 import numpy as np
 
 from introspect_jax.flow.classic import dis_flow, farneback_flow
+from introspect_jax.flow.codec import read_flo
 from introspect_jax.flow.tv_l1 import TVL1Config, tvl1, tvl1_batch
 from introspect_jax.flow.viz import flow_to_rgb
+from introspect_jax.image import rgb_to_grey
 
 W, H = 320, 240
+MIDDLEBURY = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "middlebury_flow"
+MIDDLEBURY_PAIRS = ("RubberWhale", "Hydrangea", "Dimetrodon", "Venus")
+UNKNOWN_FLOW = 1e9  # Middlebury: a component at or above this is unknown
 
 
 # --------------------------------------------------------------------------------------------
@@ -279,6 +292,75 @@ def print_table(rows, pairs):
         print(f"| {label} | {' | '.join(cells)} | {mean_epe:.3f} | {ms:.0f} |")
 
 
+def middlebury_pairs(folder: str | os.PathLike) -> list[dict]:
+    """The Middlebury pairs found under ``folder`` (frame10 -> frame11, flow10.flo), or []."""
+    pairs = []
+    for name in MIDDLEBURY_PAIRS:
+        d = Path(folder) / name
+        paths = [d / "frame10.png", d / "frame11.png", d / "flow10.flo"]
+        if not all(q.is_file() for q in paths):
+            continue
+        frames = []
+        for q in paths[:2]:
+            bgr = cv2.imread(str(q), cv2.IMREAD_COLOR)
+            frames.append(rgb_to_grey(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) / np.float32(255)))
+        gt = read_flo(paths[2])
+        known = np.all(np.abs(gt) < UNKNOWN_FLOW, axis=-1)
+        pairs.append(
+            dict(
+                name=name,
+                f0=frames[0],
+                f1=frames[1],
+                gt=np.where(known[..., None], gt, 0),
+                known=known,
+            )
+        )
+    return pairs
+
+
+def middlebury_table(folder, repeats: int) -> dict | None:
+    """Prints EPE / EPE > 3 px / ms per pair on the real Middlebury pairs; returns the figures."""
+    pairs = middlebury_pairs(folder)
+    if not pairs:
+        print(f"\n(Middlebury pairs not found under {folder}: real-data table skipped)")
+        return None
+    methods = [("ours TV-L1 (JAX)", ours_fn())]
+    methods.append(("OpenCV DIS medium", dis_flow))
+    methods.append(("OpenCV Farneback", farneback_flow))
+    try:
+        methods.append(("scikit-image TV-L1", skimage_fn()))
+    except ImportError:
+        print("(scikit-image not installed: its row is skipped)")
+    sizes = sorted({f"{p['f0'].shape[1]}x{p['f0'].shape[0]}" for p in pairs})
+    print(
+        f"\nMiddlebury (real pairs, {', '.join(sizes)}, {folder}): EPE px on known pixels / "
+        f"% of known pixels with EPE > 3 px; ms = median of {repeats} runs after a warm-up "
+        "call (JAX compilation excluded)"
+    )
+    names = [p["name"] for p in pairs]
+    print(f"| method | {' | '.join(names)} | mean EPE | mean > 3 px | ms / pair |")
+    print("|" + "---|" * (len(names) + 4))
+    gt = [f"{np.linalg.norm(p['gt'], axis=-1)[p['known']].mean():.2f}" for p in pairs]
+    print(f"| (mean ground-truth motion, px) | {' | '.join(gt)} | | | |")
+    figures = {}
+    for label, fn in methods:
+        cells, epes, outl, times = [], [], [], []
+        figures[label] = {}
+        for p in pairs:
+            flow, t = _timed(fn, p["f0"], p["f1"], repeats)
+            e = np.linalg.norm(flow - p["gt"], axis=-1)[p["known"]]
+            epes.append(float(e.mean()))
+            outl.append(float((e > 3.0).mean()))
+            times.append(t)
+            cells.append(f"{epes[-1]:.3f} / {100 * outl[-1]:.1f} %")
+            figures[label][p["name"]] = dict(epe=epes[-1], outliers_3px=outl[-1], seconds=t)
+        print(
+            f"| {label} | {' | '.join(cells)} | {np.mean(epes):.3f} | "
+            f"{100 * np.mean(outl):.1f} % | {1000 * np.mean(times):.0f} |"
+        )
+    return figures
+
+
 def batched_throughput(config, sizes=(1, 8, 32), repeats=2):
     f = jax.jit(tvl1_batch, static_argnames="config")
     pair = warped_pairs()[0]
@@ -374,6 +456,13 @@ def main(argv=None):
         default=[],
         help="with --sweep: only these settings, e.g. iterations=10,lambda_=0.25",
     )
+    p.add_argument(
+        "--middlebury",
+        default=str(MIDDLEBURY),
+        help="folder with the Middlebury pairs (default: ../shared/data/middlebury_flow)",
+    )
+    p.add_argument("--no-middlebury", action="store_true", help="skip the real Middlebury table")
+    p.add_argument("--only-middlebury", action="store_true", help="only the real Middlebury table")
     p.add_argument("--image", default=None, help="write a PNG of the flows")
     p.add_argument("--json", default=None, help="write the figures as JSON")
     args = p.parse_args(argv)
@@ -382,6 +471,11 @@ def main(argv=None):
         f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPU cores, "
         f"OpenCV {cv2.__version__}, {W}x{H}"
     )
+    if args.only_middlebury:
+        figures = middlebury_table(args.middlebury, args.repeats)
+        if args.json and figures is not None:
+            Path(args.json).write_text(json.dumps({"middlebury": figures}, indent=1))
+        return
     pairs = warped_pairs()
     if not args.no_forest:
         t = time.perf_counter()
@@ -426,6 +520,7 @@ def main(argv=None):
         print("|---|---|")
         for b, rate in batched_throughput(TVL1Config()):
             print(f"| {b} | {rate:.1f} |")
+    real = None if args.no_middlebury else middlebury_table(args.middlebury, args.repeats)
     if args.image:
         save_image(pairs, rows, args.image)
     if args.json:
@@ -437,7 +532,8 @@ def main(argv=None):
                         for (f, t), q in zip(res, pairs, strict=False)
                     }
                     for label, res in rows
-                },
+                }
+                | ({"middlebury": real} if real else {}),
                 indent=1,
             )
         )

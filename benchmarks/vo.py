@@ -16,6 +16,12 @@ inverse-depth error of the semi-dense map against exact depth, fraction of pixel
 estimate, frames/s; beside it OpenCV RGB odometry chained frame to frame with exact depth for
 every frame (RGB-D, more information than monocular VO gets).
 
+Real frames: ``--part euroc`` (in ``all`` when the data is there) runs ``run_vo`` on the 40
+rectified stereo pairs of EuRoC MAV V1_01_easy in ``../shared/data/euroc_v1_01_micro``
+(``--euroc``; 752x480, first-frame stereo depth fixes the scale; no pose ground truth in the
+fragment): frames/s, frames tracked, and the agreement of the VO's semi-dense inverse depth with
+SGBM stereo on the rectified pair (median relative error, fraction of pixels with both).
+
   python benchmarks/vo.py                 # everything (a few minutes on 2 cores)
   python benchmarks/vo.py --quick         # fewer pairs and frames
   python benchmarks/vo.py --images docs/images   # also writes vo_*.png sample figures
@@ -239,7 +245,13 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--images", type=Path, default=None, help="folder for vo_*.png figures")
-    ap.add_argument("--part", choices=("all", "pairs", "sequences"), default="all")
+    ap.add_argument("--part", choices=("all", "pairs", "sequences", "euroc"), default="all")
+    ap.add_argument(
+        "--euroc",
+        type=Path,
+        default=Path(__file__).resolve().parents[1].parent / "shared/data/euroc_v1_01_micro",
+        help="a EuRoC / ASL recording (the folder holding mav0/)",
+    )
     args = ap.parse_args(argv)
     size = (320, 240)
     gaps = (1, 3) if args.quick else (1, 2, 4, 8)
@@ -250,6 +262,51 @@ def main(argv=None):
         _pairs_part(args, size, gaps)
     if args.part in ("all", "sequences"):
         _sequences_part(args)
+    if args.part in ("all", "euroc"):
+        _euroc_part(args)
+
+
+class _Prefix:
+    """The first ``n`` frames of a sequence (to compile on the same shapes)."""
+
+    def __init__(self, seq, n):
+        self.seq, self.n = seq, n
+        for k in ("name", "K", "image_size", "fps", "baseline"):
+            setattr(self, k, getattr(seq, k))
+        self.timestamps, self.poses = seq.timestamps[:n], seq.poses[:n]
+
+    def __len__(self):
+        return self.n
+
+    def __getattr__(self, k):  # rgb, grey, depth, stereo_depth
+        return getattr(self.seq, k)
+
+
+def _euroc_part(args):
+    from introspect_jax.data.formats import open_sequence
+
+    if not (args.euroc / "mav0").is_dir():
+        print(f"\n(no EuRoC recording at {args.euroc}: skipped)")
+        return
+    seq = open_sequence(args.euroc)
+    n = len(seq)
+    stereo = np.stack([seq.stereo_depth(i) for i in range(n)])
+    cfg = VOConfig(init="stereo", progress=False)
+    run_vo(_Prefix(seq, 3), config=cfg)  # compile
+    t = time.perf_counter()
+    r = run_vo(seq, config=cfg)
+    dt = time.perf_counter() - t
+    err, frac = idepth_error(r.idepth[1:], stereo[1:])
+    w, h = seq.image_size
+    print(
+        f"\n| EuRoC V1_01_easy (real, rectified {w}x{h}, stereo init) | frames | frames/s | tracked | "
+        "keyframes | VO vs stereo: median rel. idepth error | pixels with an estimate |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    print(
+        f"| {seq.name} | {n} | {(n - 1) / dt:.2f} | {int(r.converged.sum())} / {n} | "
+        f"{int(r.keyframe.sum())} | {err:.3f} | {frac:.3f} |"
+    )
 
 
 def _pairs_part(args, size, gaps):

@@ -1,5 +1,7 @@
 """The introspection dataset, model inputs, composed steps and the online introspector."""
 
+from pathlib import Path
+
 import cv2
 import jax
 import jax.numpy as jnp
@@ -406,3 +408,54 @@ def test_online_example_script(smoke_run):
     assert out["alerts"] == [i for i, x in enumerate(out["scores"]) if x > 0.5]
     assert json.loads((root / "run" / "scores.json").read_text())["alerts"] == out["alerts"]
     assert (root / "run" / "scores.png").is_file()
+
+
+def test_target_chain_on_a_sequence_reproduces_the_runs_own_targets(smoke_run):
+    """The chain for a new recording (online example, ``targets=true``) on a validation
+    sequence of the run: the run's estimators give exactly the targets the run cached."""
+    import json
+
+    from test_experiments import _load
+
+    from introspect_jax.introspection import dataset as D
+
+    _, root, _, _ = smoke_run
+    run = root / "run"
+    argv = ["--workdir", str(run), "--data-root", str(root / "forest"), "--no-progress"]
+    out = _load("introspect_online").main([*argv, "--set", "targets=true"])
+    name = Path(out["sequence"]).name
+    got = json.loads((run / "targets.json").read_text())
+    assert set(got) == {"vo", "depth_cnn", "patch_regression"}
+    for system, t in got.items():
+        cached, _ = D.load_targets(run / "cache" / "targets" / system / f"{name}.npz")
+        # The same estimator on the same frames in the same code: exact.
+        np.testing.assert_array_equal(np.asarray(t["failure"]), cached["failure"])
+        np.testing.assert_array_equal(np.asarray(t["error"], float), cached["error"])
+    assert (run / "chain.png").is_file()
+
+
+EUROC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc_v1_01_micro"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (EUROC / "mav0").is_dir(), reason="the shared EuRoC fragment is absent")
+def test_target_chain_on_a_real_euroc_recording(smoke_run):
+    """The 40 real stereo pairs of EuRoC V1_01_easy (752x480) through the whole chain, from
+    the entry point: the VO tracks every frame and every target is finite."""
+    import json
+    import shutil
+
+    from test_experiments import _load
+
+    _, root, _, _ = smoke_run
+    run = root / "run_euroc"
+    shutil.copytree(root / "run", run)  # the run's estimators and introspector, a new folder
+    argv = ["--workdir", str(run), "--sequence", str(EUROC), "--no-progress"]
+    out = _load("introspect_online").main([*argv, "--set", "targets=true"])
+    assert len(out["scores"]) == 40 and all(0 <= x <= 1 for x in out["scores"])
+    got = json.loads((run / "targets.json").read_text())
+    assert got["vo"]["converged"] == [True] * 40
+    for system, t in got.items():
+        for k in ("failure", "error", "confidence"):
+            assert np.all(np.isfinite(t[k])), (system, k)
+    assert (run / "chain.png").is_file()

@@ -362,18 +362,66 @@ def _cached(path: Path, want: dict[str, Any]) -> bool:
     return not differs
 
 
+def _estimator_folder(cache: Path, system: str, fit_on, fit_ids) -> Path:
+    """Where the estimator of ``system`` fitted on ``fit_on`` (with those identities) lives."""
+    if fit_on is None:
+        return cache / "estimators" / system / "all"
+    pairs = sorted(zip(fit_on, fit_ids, strict=True))
+    digest = hashlib.sha256(" ".join(i for _, i in pairs).encode()).hexdigest()
+    return (
+        cache
+        / "estimators"
+        / system
+        / ("fit_" + "_".join(n for n, _ in pairs)[:120] + "_" + digest[:12])
+    )
+
+
+def sequence_targets_with_run(
+    seq, cache_dir: str | os.PathLike, cfg: IntrospectionDataConfig, *, progress: bool = False
+) -> dict[str, tuple[dict[str, np.ndarray], PerceptionOutput]]:
+    """Every system's perception and targets on a new sequence ``seq`` (one the run never
+    saw, e.g. a real recording), with the run's own estimators: the VO as configured, the
+    learned systems as fitted on all the run's training sequences (read from the cache
+    ``cache_dir`` that :func:`build_targets` wrote). ``seq`` needs stereo depth (the targets).
+
+    Returns:
+      ``{system: (targets, perception output)}`` (keys of :func:`sequence_targets`; the VO's
+      also ``converged``, bool (N,): the frames it tracked).
+    Raises:
+      FileNotFoundError: the cache holds no fitted estimator of a learned system.
+    """
+    cache = Path(cache_dir)
+    paths, _ = trajectory_library(cfg.library)
+    stereo = _stereo(seq)
+    out = {}
+    for system in cfg.systems:
+        if system == "vo":
+            est = make_perception("vo", config=cfg.vo)
+        else:
+            metas = [load_targets(f)[1] for f in sorted((cache / "targets" / system).glob("*.npz"))]
+            fits = [m for m in metas if m.get("fitted_on")]
+            if not fits:
+                raise FileNotFoundError(
+                    f"{cache / 'targets' / system}: no target of a fitted {system}"
+                )
+            best = max(fits, key=lambda m: len(m["fitted_on"]))  # the fit on all training data
+            folder = _estimator_folder(cache, system, best["fitted_on"], best["fit_ids"])
+            est = make_perception(system, config=getattr(cfg, system)).load(folder)
+        res = est.run(seq, progress=progress)
+        t = sequence_targets(res, stereo, np.asarray(seq.K), paths, cfg)
+        if getattr(est, "last_run", None) is not None:  # the VO: which frames were tracked
+            t["converged"] = np.asarray(est.last_run.converged, bool)
+        out[system] = (t, res)
+    return out
+
+
 def _estimator(system, cfg, fit_on, seqs, ids, cache: Path, *, progress: bool):
     """The perception system, fitted on ``fit_on`` (cached under ``estimators/``, in a folder
     named by the training sequences and keyed by their identities)."""
     if system == "vo":
         return make_perception("vo", config=cfg.vo)
     est = make_perception(system, config=getattr(cfg, system))
-    if fit_on is None:
-        key = "all"
-    else:
-        digest = hashlib.sha256(" ".join(ids[n] for n in sorted(fit_on)).encode()).hexdigest()
-        key = "fit_" + "_".join(sorted(fit_on))[:120] + "_" + digest[:12]
-    folder = cache / "estimators" / system / key
+    folder = _estimator_folder(cache, system, fit_on, [ids[n] for n in fit_on or ()])
     if (folder / "params.msgpack").is_file():
         try:
             return est.load(folder)

@@ -7,6 +7,14 @@ writes ``scores.json`` (the score of every frame, the alerts, the warm time per 
 ``scores.png`` (the scores with the threshold, and the target failure when the run cached it for
 this sequence) into ``workdir``. With no sequence it scores the first validation sequence of the
 run's built-in forest.
+
+With ``targets`` (``--set targets=true``) the whole target chain runs on the sequence, which
+may be one the run never saw (a real recording: EuRoC, TUM, KITTI, ours): every system of the
+run (the VO, and the depth CNN and patch regression as fitted on the run's training data, from
+its cache), the planner's labels from each system's depth and from the sequence's stereo depth,
+the targets (:func:`~introspect_jax.introspection.dataset.sequence_targets_with_run`), written
+to ``targets.json``, and ``chain.png``: frames, stereo depth and the VO's depth at four times,
+and every system's per-frame target with the introspection score.
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ from tqdm.auto import tqdm
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.data.formats import open_sequence
 from introspect_jax.data.sequence import sequence_identity
+from introspect_jax.geometry.depth import safe_inverse
 from introspect_jax.introspection import dataset as D
 from introspect_jax.introspection.online import Introspector, describe
 from introspect_jax.runs import DATA_ROOT, forest
@@ -41,6 +50,10 @@ class OnlineConfig(Config):
     threshold: float | None = None
     # Score at most this many frames (0 = all).
     max_frames: int = 0
+    # Also run every system of the run on the sequence (the VO, and the learned systems as
+    # fitted on the run's training data) and compute their targets against the sequence's
+    # stereo depth: targets.json and chain.png (a new recording, e.g. EuRoC, needs stereo).
+    targets: bool = False
 
     def __post_init__(self):
         if self.max_frames < 0:
@@ -95,6 +108,17 @@ def run(
         t, meta = D.load_targets(cache)
         if meta.get("sequence_id") == sequence_identity(seq):
             target = t["failure"][:n]
+    if cfg.targets:
+        chain = D.sequence_targets_with_run(seq, run_dir / "cache", intro.config.data)
+        target = chain[intro.system][0]["failure"][:n]
+        record = {
+            s: {k: [float(x) for x in t[k][:n]] for k in ("failure", "error", "confidence")}
+            for s, (t, _) in chain.items()
+        }
+        if "converged" in chain.get("vo", ({},))[0]:
+            record["vo"]["converged"] = [bool(x) for x in chain["vo"][0]["converged"][:n]]
+        (run_dir / "targets.json").write_text(json.dumps(record, indent=1, allow_nan=True))
+        plot_chain(run_dir / "chain.png", seq, chain, np.asarray(scores), intro.system, n)
     out = {
         "sequence": str(seq_path),
         "system": intro.system,
@@ -106,6 +130,46 @@ def run(
     (run_dir / "scores.json").write_text(json.dumps(out, indent=1))
     plot_scores(run_dir / "scores.png", np.asarray(scores), target, intro.threshold, seq.name)
     return out
+
+
+def plot_chain(path, seq, chain, scores, system: str, n: int) -> None:
+    """Frames, stereo depth and the VO's depth at four times, and every system's per-frame
+    failure target with the introspection score, over the first ``n`` frames."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    picks = sorted({0, n // 3, (2 * n) // 3, n - 1})
+    vo = chain.get("vo", (None, None))[1]
+    rows = 3 if vo is not None else 2
+    fig = plt.figure(figsize=(3 * len(picks), 2.2 * rows + 2.6))
+    grid = fig.add_gridspec(rows + 1, len(picks), height_ratios=[1] * rows + [1.3])
+    for c, i in enumerate(picks):
+        st = seq.stereo_depth(i)
+        images = [
+            (seq.grey(i), "gray", f"frame {i}"),
+            (safe_inverse(st), "magma", "stereo 1/depth"),
+        ]
+        if vo is not None:
+            images.append((vo.idepth[i], "magma", "VO 1/depth"))
+        vmax = float(np.percentile(images[1][0][images[1][0] > 0], 98)) if (st > 0).any() else 1
+        for r, (img, cmap, title) in enumerate(images):
+            ax = fig.add_subplot(grid[r, c])
+            ax.imshow(img, cmap=cmap, vmin=0, vmax=None if r == 0 else vmax)
+            ax.set_title(title, fontsize=8)
+            ax.axis("off")
+    ax = fig.add_subplot(grid[rows, :])
+    for s, (t, _) in chain.items():
+        ax.plot(t["failure"][:n], label=f"{s} target failure")
+    ax.plot(scores[:n], "k--", label=f"introspection score ({system})")
+    ax.set_xlabel("frame")
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title(f"{seq.name}: targets against stereo depth, and the score", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 def plot_scores(path, scores, target, threshold, name) -> None:

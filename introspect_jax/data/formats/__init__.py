@@ -1,11 +1,12 @@
-"""Sequence formats on disk: ours, TUM RGB-D and KITTI odometry, all read as a lazy
-:class:`~introspect_jax.data.sequence.Sequence` (poses ``T_w_c``, K, frames on demand).
+"""Sequence formats on disk: ours, TUM RGB-D, KITTI odometry and EuRoC MAV (ASL), all read as
+a lazy :class:`~introspect_jax.data.sequence.Sequence` (poses ``T_w_c``, K, frames on demand).
 
 One module a format, each documenting its layout: :mod:`.ours` (written by
-:func:`write_sequence` / :class:`SequenceWriter`), :mod:`.tum` and :mod:`.kitti`; the shared
-helpers (PNG and depth PNG I/O, quaternions, TUM trajectories, line parsers, K and frame-size
-checks) are in :mod:`.common`. :func:`open_sequence` picks the reader from a folder's contents
-and :func:`open_sequences` opens a list of sequence folders or folders holding them.
+:func:`write_sequence` / :class:`SequenceWriter`), :mod:`.tum`, :mod:`.kitti` and
+:mod:`.euroc`; the shared helpers (PNG and depth PNG I/O, quaternions, TUM trajectories,
+line parsers, K and frame-size checks) are in :mod:`.common`. :func:`open_sequence` picks the
+reader from a folder's contents and :func:`open_sequences` opens a list of sequence folders or
+folders holding them.
 
 Readers raise ``FileNotFoundError`` / ``ValueError`` naming the file (and line) for a missing
 file, a truncated or undecodable PNG, a malformed line, invalid intrinsics, a frame of the wrong
@@ -15,7 +16,8 @@ Which folder is a sequence folder (:func:`is_sequence_folder`): one holding any 
 :data:`SEQUENCE_MARKERS`, the files and folders that some format here puts at a sequence's top
 level: ``calibration.json``, ``meta.json`` (ours); ``rgb.txt``, ``depth.txt``,
 ``groundtruth.txt``, ``rgb/``, ``depth/`` (TUM and ours); ``sequences/``, ``poses/`` (a KITTI
-root); ``calib.txt``, ``times.txt`` (a KITTI ``sequences/NN`` folder, which is not opened itself:
+root); ``mav0/`` (a EuRoC / ASL root; a ``mav0`` folder with ``cam0/`` and ``cam1/`` counts too);
+``calib.txt``, ``times.txt`` (a KITTI ``sequences/NN`` folder, which is not opened itself:
 the error says to pass the KITTI root). A folder with a marker is opened and any error is
 raised; a folder with none is not a sequence (a parent folder's unmarked subfolders are
 ignored).
@@ -50,6 +52,7 @@ from introspect_jax.data.formats.common import (
     write_png,
     write_tum_trajectory,
 )
+from introspect_jax.data.formats.euroc import EurocSequence
 from introspect_jax.data.formats.kitti import KittiSequence, read_kitti_calib, read_kitti_poses
 from introspect_jax.data.formats.ours import (
     OurSequence,
@@ -65,6 +68,7 @@ __all__ = [
     "DEPTH_FACTOR",
     "SEQUENCE_MARKERS",
     "TUM_INTRINSICS",
+    "EurocSequence",
     "KittiSequence",
     "OpenedSequences",
     "OurSequence",
@@ -105,6 +109,7 @@ SEQUENCE_MARKERS = (
     "poses",
     "calib.txt",
     "times.txt",
+    "mav0",
 )
 
 
@@ -129,13 +134,19 @@ class OpenedSequences(list[Sequence]):
 def is_sequence_folder(path) -> bool:
     """True when folder ``path`` holds any of :data:`SEQUENCE_MARKERS` (see module doc)."""
     path = Path(path)
-    return path.is_dir() and any((path / m).exists() for m in SEQUENCE_MARKERS)
+    return path.is_dir() and (any((path / m).exists() for m in SEQUENCE_MARKERS) or _is_mav0(path))
+
+
+def _is_mav0(path: Path) -> bool:
+    """A EuRoC ``mav0`` folder itself (``cam0/`` and ``cam1/`` inside)."""
+    return path.name == "mav0" and (path / "cam0").is_dir() and (path / "cam1").is_dir()
 
 
 def open_sequence(path, **kwargs):
     """Opens ``path`` as our format (``calibration.json``), TUM (``rgb.txt``; keywords of
-    :class:`TumSequence`) or KITTI (``sequences/``; keywords of :class:`KittiSequence`, e.g.
-    ``sequence=``, default "00").
+    :class:`TumSequence`), KITTI (``sequences/``; keywords of :class:`KittiSequence`, e.g.
+    ``sequence=``, default "00") or EuRoC / ASL (``mav0/``, or the ``mav0`` folder itself;
+    keywords of :class:`EurocSequence`).
 
     Raises:
       FileNotFoundError naming ``calibration.json`` for a folder of ours that lost it (it has
@@ -155,6 +166,8 @@ def open_sequence(path, **kwargs):
         return TumSequence(path, **kwargs)
     if (path / "sequences").is_dir():
         return KittiSequence(path, **kwargs)
+    if (path / "mav0").is_dir() or _is_mav0(path):
+        return EurocSequence(path, **kwargs)
     if (path / "calib.txt").is_file() and (path / "times.txt").is_file():
         raise FileNotFoundError(
             f"{path}: a KITTI sequences/NN folder; open the KITTI root (holding sequences/ and "
@@ -164,7 +177,7 @@ def open_sequence(path, **kwargs):
     if (path / "rgb").is_dir():
         hint = " (rgb/ without rgb.txt: a sequence of ours whose writer did not finish?)"
     raise FileNotFoundError(
-        f"{path}: no calibration.json, rgb.txt or sequences/ found; not a known sequence "
+        f"{path}: no calibration.json, rgb.txt, sequences/ or mav0/ found; not a known sequence "
         f"format{hint}"
     )
 
