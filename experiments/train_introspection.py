@@ -7,9 +7,9 @@
         --imagenet-weights bvlc_alexnet.npy --temporal-weights checkpoints/pretrain_flow/paper
 
 With no sequence flags it writes (or reuses) the built-in forest dataset under --data-root
-(forest/<config>, the same as make_forest.py's). Sequences are folders in our format, TUM RGB-D
-or KITTI odometry (with stereo depth: KITTI's stereo pair, our format's stereo_depth/; TUM has
-none, so its targets need stereo_depth/ added). The temporal stack starts from
+(forest/<config>, the same as make_forest.py's). Sequences are folders in our format, TUM RGB-D,
+KITTI odometry or EuRoC / ASL (with stereo depth: KITTI's and EuRoC's rectified pairs, our
+format's stereo_depth/; TUM has none, so its targets need stereo_depth/ added). The temporal stack starts from
 pretrain_flow.py's output: --temporal-weights, or the default pretrain_flow run folder of the
 same config when it exists (--no-temporal-weights to start from scratch). Writes metrics.json,
 efr.png, TensorBoard logs (tb/), the checkpoints and introspector.msgpack/.json into --workdir
