@@ -399,7 +399,8 @@ def sequence_targets_with_run(
             est = make_perception("vo", config=cfg.vo)
         else:
             metas = [load_targets(f)[1] for f in sorted((cache / "targets" / system).glob("*.npz"))]
-            fits = [m for m in metas if m.get("fitted_on")]
+            want = _target_settings(system, cfg)  # records of this run's settings only
+            fits = [m for m in metas if m.get("fitted_on") and m.get("settings") == want]
             if not fits:
                 raise FileNotFoundError(
                     f"{cache / 'targets' / system}: no target of a fitted {system}"
