@@ -20,7 +20,8 @@ Real frames: ``--part euroc`` (in ``all`` when the data is there) runs ``run_vo`
 rectified stereo pairs of EuRoC MAV V1_01_easy in ``../shared/data/euroc_v1_01_micro``
 (``--euroc``; 752x480, first-frame stereo depth fixes the scale; no pose ground truth in the
 fragment): frames/s, frames tracked, and the agreement of the VO's semi-dense inverse depth with
-SGBM stereo on the rectified pair (median relative error, fraction of pixels with both).
+SGBM stereo on the rectified pair (median relative error over the pixels with both; the
+fraction of pixels with a VO estimate).
 
   python benchmarks/vo.py                 # everything (a few minutes on 2 cores)
   python benchmarks/vo.py --quick         # fewer pairs and frames

@@ -377,12 +377,20 @@ def _estimator_folder(cache: Path, system: str, fit_on, fit_ids) -> Path:
 
 
 def sequence_targets_with_run(
-    seq, cache_dir: str | os.PathLike, cfg: IntrospectionDataConfig, *, progress: bool = False
+    seq,
+    cache_dir: str | os.PathLike,
+    cfg: IntrospectionDataConfig,
+    *,
+    train: Mapping[str, str] | None = None,
+    progress: bool = False,
 ) -> dict[str, tuple[dict[str, np.ndarray], PerceptionOutput]]:
     """Every system's perception and targets on a new sequence ``seq`` (one the run never
     saw, e.g. a real recording), with the run's own estimators: the VO as configured, the
     learned systems as fitted on all the run's training sequences (read from the cache
     ``cache_dir`` that :func:`build_targets` wrote). ``seq`` needs stereo depth (the targets).
+    ``train`` (``{name: sequence_identity}`` of the run's training sequences, its
+    ``data.json``) names that fit exactly; without it the cache's record of the widest fit made
+    with this config's settings is taken.
 
     Returns:
       ``{system: (targets, perception output)}`` (keys of :func:`sequence_targets`; the VO's
@@ -397,6 +405,12 @@ def sequence_targets_with_run(
     for system in cfg.systems:
         if system == "vo":
             est = make_perception("vo", config=cfg.vo)
+        elif train is not None:
+            names = sorted(train)
+            folder = _estimator_folder(cache, system, names, [train[n] for n in names])
+            if not (folder / "params.msgpack").is_file():
+                raise FileNotFoundError(f"{folder}: no {system} fitted on the run's training data")
+            est = make_perception(system, config=getattr(cfg, system)).load(folder)
         else:
             metas = [load_targets(f)[1] for f in sorted((cache / "targets" / system).glob("*.npz"))]
             want = _target_settings(system, cfg)  # records of this run's settings only

@@ -3,7 +3,7 @@
 ``run(cfg, workdir, ...)`` (``Config``: :class:`~introspect_jax.introspection.config.IntrospectionConfig`):
 
 1. sequences: the built-in forest dataset (written once under ``data_root``, or reused), or
-   the user's (our format, TUM RGB-D, KITTI), split by contiguous sequences;
+   the user's (our format, TUM RGB-D, KITTI, EuRoC), split by contiguous sequences;
 2. targets: every perception system run once per sequence and cached
    (:mod:`introspect_jax.introspection.dataset`); flow into the flow store;
 3. the two-stack network trained with a softmax on the failure classes
@@ -17,7 +17,9 @@
    (``introspector.msgpack`` / ``.json``) for :class:`~introspect_jax.introspection.Introspector`.
 
 Run folder: ``metrics.json``, ``efr.png``, ``tb/``, ``metrics.jsonl``, the checkpoints,
-``introspector.*``, ``cache/`` (targets, fitted estimators, flow store).
+``introspector.*``, ``data.json`` (the identities of the training and validation sequences:
+the checkpoints resume only on them, and the online example's target chain loads the
+estimators fitted on them), ``cache/`` (targets, fitted estimators, flow store).
 
 Several processes (:mod:`introspect_jax.parallel`; every process runs the same call, the
 run folder and data on a shared filesystem): process 0 writes the built-in forest, the targets
@@ -65,6 +67,9 @@ from introspect_jax.train.optim import OptimConfig, make_optimizer
 from introspect_jax.train.state import TrainState
 
 Config = IntrospectionConfig
+
+# The identities of the run's training and validation sequences ({"train": {name: id}, ...}).
+DATA_FILE = "data.json"
 
 
 def preset(name: str) -> IntrospectionConfig:
@@ -356,6 +361,12 @@ def run(
         model=cfg.model.replace(num_classes=len(systems) * cfg.num_bins),
         data=cfg.data.replace(image_size=cfg.model.image_size, flow_length=cfg.model.flow_length),
     )
+    data_identity = {
+        split: {s.name: sequence_identity(s) for s in seqs}
+        for split, seqs in (("train", train_sequences), ("val", val_sequences))
+    }
+    if parallel.is_main_process():  # what the run was trained on (read by the online example)
+        (workdir / DATA_FILE).write_text(json.dumps(data_identity, indent=1, sort_keys=True))
     cache = workdir / "cache"
     targets = D.build_targets(train_sequences, val_sequences, cache, cfg.data, progress=progress)
     store = cache / "flow_store"
@@ -431,10 +442,7 @@ def run(
         config=cfg,
         progress=progress,
         desc="introspection",
-        data_identity={
-            split: {s.name: sequence_identity(s) for s in seqs}
-            for split, seqs in (("train", train_sequences), ("val", val_sequences))
-        },
+        data_identity=data_identity,
     )
     params = jax.device_get(state.params)
 

@@ -36,6 +36,7 @@ from introspect_jax.geometry.depth import safe_inverse
 from introspect_jax.introspection import dataset as D
 from introspect_jax.introspection.online import Introspector, describe
 from introspect_jax.runs import DATA_ROOT, forest
+from introspect_jax.runs.introspection import DATA_FILE
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,7 +110,9 @@ def run(
         if meta.get("sequence_id") == sequence_identity(seq):
             target = t["failure"][:n]
     if cfg.targets:
-        chain = D.sequence_targets_with_run(seq, run_dir / "cache", intro.config.data)
+        data_file = run_dir / DATA_FILE  # the run's training sequences
+        train = json.loads(data_file.read_text())["train"] if data_file.is_file() else None
+        chain = D.sequence_targets_with_run(seq, run_dir / "cache", intro.config.data, train=train)
         target = chain[intro.system][0]["failure"][:n]
         record = {
             s: {k: [float(x) for x in t[k][:n]] for k in ("failure", "error", "confidence")}
