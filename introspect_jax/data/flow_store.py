@@ -143,22 +143,23 @@ def video_identity(path: str | os.PathLike, chunk: int = 1 << 14) -> str:
 _NOT_CONTENT = ("workers", "batch_size")
 
 
-def _content_settings(config: ExtractConfig) -> dict:
-    d = json.loads(json.dumps(config.to_dict()))
+def _content_settings(settings: Mapping) -> dict:
+    """The settings that change the flow (JSON-normalised)."""
+    d = json.loads(json.dumps(dict(settings)))
     return {k: v for k, v in d.items() if k not in _NOT_CONTENT}
 
 
-def _stale(folder: Path, src: _Source, source_id: str, config: ExtractConfig) -> str | None:
-    """None when ``folder`` holds ``src``'s flow made with ``config``; else why not ("" for a
-    folder that is simply missing or unfinished)."""
+def _stale(folder: Path, source_id: str, config: ExtractConfig) -> str | None:
+    """None when ``folder`` holds the flow of the input ``source_id`` made with ``config``;
+    else why not ("" for a folder that is simply missing or unfinished)."""
     try:
         meta = codec.read_marker(folder)
     except codec.FlowStoreError:
         return ""
     if meta.get("source_id") != source_id:
         return f"made from other data (identity {meta.get('source_id')} -> {source_id})"
-    old = {k: v for k, v in (meta.get("config") or {}).items() if k not in _NOT_CONTENT}
-    new = _content_settings(config)
+    old = _content_settings(meta.get("config") or {})
+    new = _content_settings(config.to_dict())
     if old != new:
         keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
         return f"made with other settings ({', '.join(keys)})"
@@ -331,7 +332,7 @@ def extract_flow_store(
     ids = {}
     for src in sources:
         ids[src.key] = src.identity()
-        why = _stale(out_dir / src.key, src, ids[src.key], config)
+        why = _stale(out_dir / src.key, ids[src.key], config)
         if why is None:
             report.skipped.append(src.key)
             continue
