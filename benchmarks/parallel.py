@@ -55,7 +55,12 @@ def _build(config: str, global_batch: int):
     edges = tuple(tuple(np.linspace(0, 1, cfg.num_bins + 1)[1:-1]) for _ in systems)
     model = TwoStackAlexNet(cfg.model)
     forward = IM.make_forward(
-        model, len(systems), cfg.num_bins, cfg.data.flow_scale, cfg.normalisation
+        model,
+        len(systems),
+        cfg.num_bins,
+        cfg.data.flow_scale,
+        cfg.normalisation,
+        flow_mean=cfg.flow_mean,
     )
     loss_fn = IM.make_loss_fn(
         forward, systems, edges, joint=False, C=cfg.C, epsilon=cfg.epsilon, hinge_weight=1.0

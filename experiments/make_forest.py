@@ -10,8 +10,8 @@ Examples:
 The presets are the forests of train_introspection.py's presets, written to the same default
 folder (<data-root>/forest/<config>, or forest/custom_<hash> for another config), so the
 introspection run finds them written. Run it again after an interruption: finished sequences
-are skipped, a half-written one is redone. The split is contiguous by sequence (train.txt /
-val.txt); see docs/data.md for the format.
+are skipped, a half-written one is redone. The split is contiguous by sequence (train.txt,
+val.txt, test.txt); see docs/data.md for the format.
 """
 
 from __future__ import annotations
@@ -36,10 +36,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     workdir = workdir or str(forest.folder(cfg, args.data_root))
     info = forest.run(cfg, workdir, progress=not args.no_progress)
-    n_train = sum(e["split"] == "train" for e in info["sequences"])
+    n = {k: sum(e["split"] == k for e in info["sequences"]) for k in ("train", "val", "test")}
     print(
-        f"{workdir}: {len(info['sequences'])} sequences ({n_train} train, "
-        f"{len(info['sequences']) - n_train} val), {info['skipped']} already there"
+        f"{workdir}: {len(info['sequences'])} sequences ({n['train']} train, {n['val']} val, "
+        f"{n['test']} test), {info['skipped']} already there"
     )
     return 0
 

@@ -3,16 +3,19 @@
     python experiments/train_introspection.py                    # built-in forest, ~15 CPU min
     python experiments/train_introspection.py --config smoke     # seconds
     python experiments/train_introspection.py --config paper \\
-        --train /data/bird/seq_00 /data/bird/seq_01 ... --val /data/bird/seq_50 ... \\
+        --train /data/bird/seq_00 ... --val /data/bird/seq_40 ... --test /data/bird/seq_50 ... \\
         --imagenet-weights bvlc_alexnet.npy --temporal-weights checkpoints/pretrain_flow/paper
 
 With no sequence flags it writes (or reuses) the built-in forest dataset under --data-root
 (forest/<config>, the same as make_forest.py's). Sequences are folders in our format, TUM RGB-D,
-KITTI odometry or EuRoC / ASL (with stereo depth: KITTI's and EuRoC's rectified pairs, our
-format's stereo_depth/; TUM has none, so its targets need stereo_depth/ added). The temporal stack starts from
+KITTI odometry or EuRoC / ASL, split by sequence: the network trains on --train, every choice
+(C, the score's calibration, the combination with the confidence) is made on --val, and the
+figures are measured once on --test. The targets need stereo depth (KITTI's and EuRoC's
+rectified pairs, our format's stereo_depth/; TUM has none, so its targets need stereo_depth/
+added). The temporal stack starts from
 pretrain_flow.py's output: --temporal-weights, or the default pretrain_flow run folder of the
 same config when it exists (--no-temporal-weights to start from scratch). Writes metrics.json,
-efr.png, TensorBoard logs (tb/), the checkpoints and introspector.msgpack/.json into --workdir
+efr.png, reliability.png, TensorBoard logs (tb/), the checkpoints and introspector.msgpack/.json into --workdir
 (default checkpoints/introspection/<config>); run it again with the same --workdir to resume.
 """
 
@@ -32,6 +35,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser = make_parser(__doc__, data=True)
     parser.add_argument("--train", nargs="+", default=[], help="training sequence folders")
     parser.add_argument("--val", nargs="+", default=[], help="validation sequence folders")
+    parser.add_argument("--test", nargs="+", default=[], help="test sequence folders")
     parser.add_argument(
         "--skip-bad", action="store_true", help="skip (and list) sequences that cannot be read"
     )
@@ -42,10 +46,10 @@ def main(argv: list[str] | None = None) -> dict:
     args, cfg, workdir = setup(
         parser, argv, introspection.Config, introspection.preset, "introspection"
     )
-    if bool(args.train) != bool(args.val):
-        parser.error("--train and --val go together")
+    if len({bool(args.train), bool(args.val), bool(args.test)}) > 1:
+        parser.error("--train, --val and --test go together")
     split = {}
-    for flag in ("train", "val"):
+    for flag in ("train", "val", "test"):
         try:
             split[flag] = (
                 open_sequences(getattr(args, flag), skip_bad=args.skip_bad) if args.train else None
@@ -69,6 +73,7 @@ def main(argv: list[str] | None = None) -> dict:
         workdir,
         train_sequences=split["train"],
         val_sequences=split["val"],
+        test_sequences=split["test"],
         data_dir=forest.folder(cfg.forest, args.data_root),
         imagenet_weights=args.imagenet_weights,
         imagenet_layout=args.imagenet_layout,

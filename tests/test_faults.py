@@ -360,6 +360,7 @@ def test_a_broken_training_sequence_stops_the_script_naming_it(tmp_path, capsys)
     mod = _load("train_introspection")
     argv = ["--config", "smoke", "--workdir", str(tmp_path / "run"), "--no-progress"]
     argv += ["--no-temporal-weights", "--train", str(parent), "--val", str(parent / "good")]
+    argv += ["--test", str(parent / "good")]
     with pytest.raises(SystemExit):
         mod.main(argv)
     err = capsys.readouterr().err

@@ -228,6 +228,36 @@ def test_bad_arguments_are_named():
         E.introspector_id("/nonexistent/run")
 
 
+def test_flight_camera_stereo_depth_has_no_blind_band():
+    """The flight camera matches the widened pair as the dataset does (tests/test_stereo_band.py):
+    at 160x120 the left D = 32 columns have stereo depth as often as the rest, over surface
+    pixels whose disparity SGBM can find (0.5 px to D - 1 px)."""
+    from introspect_jax.data.stereo import StereoConfig, num_disparities, sgbm_depth
+    from introspect_jax.world.simulate import plan_sequence
+
+    w, h = 160, 120
+    d_px = num_disparities(StereoConfig(), w)
+    assert d_px == 32
+    plan = plan_sequence(seed=0, num_frames=40, image_size=(w, h), forest="summer")
+    cam = sim.FlightCamera(
+        plan.forest, plan.forest_cfg, (w, h), render=plan.render_cfg, effects=plan.effects
+    )
+    fl, fxb = plan.flight, cam.K[0, 0] * plan.render_cfg.baseline_m
+    counts = np.zeros((2, 2))  # (band, rest) x (surface, valid)
+    for i in (0, 13, 26, 39):
+        frame = cam.capture(i, fl.T_w_c[i], fl.omega_c[i], fl.vel_c[i])
+        sd, d = cam.stereo_depth(frame), frame.depth
+        assert sd.shape == (h, w) and sd.dtype == np.float32
+        surface = (d > 0) & (d * (d_px - 1) >= fxb) & (d * 0.5 <= fxb)
+        for j, cols in enumerate((np.arange(w) < d_px, np.arange(w) >= d_px)):
+            counts[j] += [(surface & cols).sum(), (surface & cols & (sd > 0)).sum()]
+    band, rest = counts[:, 1] / counts[:, 0]
+    assert band >= 0.8 * rest, (band, rest)
+    # The unwidened pair is blind there.
+    old = sgbm_depth(frame.rgb, cam.right_view(frame), float(cam.K[0, 0]), fxb / cam.K[0, 0])
+    assert not np.any(old[:, :d_px] > 0)
+
+
 # ----------------------------------------------------------------------------- determinism
 
 

@@ -52,10 +52,16 @@ def test_prepare_inputs_against_numpy():
     rng = np.random.default_rng(0)
     frame = rng.integers(0, 256, (2, 5, 5, 3), dtype=np.uint8)
     flow = rng.integers(0, 256, (2, 5, 5, 4), dtype=np.uint8)
-    x, f = IM.prepare_inputs(frame, flow, (0.5, 2.0), "caffe")
+    x, f = IM.prepare_inputs(frame, flow, (0.5, 2.0), "caffe", flow_mean="subtract")
     ref = frame[..., ::-1].astype(np.float32) - np.array([104.0, 117.0, 123.0])
     np.testing.assert_allclose(np.asarray(x), ref, atol=1e-4)  # integers: exact
     g = codec.dequantise(flow) * np.array([0.5, 2.0, 0.5, 2.0])
+    # The default keeps the global motion (the rotation cue): dequantised and scaled only
+    # (levels x 40 / 255 - 20, times a power of two: float32 rounding, <= 3e-6 of 40).
+    _, kept = IM.prepare_inputs(frame, flow, (0.5, 2.0), "caffe")
+    np.testing.assert_allclose(np.asarray(kept), g, atol=1e-4)
+    with pytest.raises(ValueError, match="flow_mean"):
+        IM.prepare_inputs(frame, flow, (0.5, 2.0), "caffe", flow_mean="median")
     g = g - g.mean(axis=(1, 2), keepdims=True)
     # float32 means of 25 values <= 40 (vs float64): <= 24 roundings of sums <= 1000, / 25:
     # <= 3e-5.
@@ -76,6 +82,48 @@ def _tiny_output(rng, n=3, h=48, w=64):
     return PerceptionOutput(idepth, var, 0.01), stereo
 
 
+def test_unknown_ground_truth_is_free_space_for_the_labels():
+    # A perception that sees a wall 1.5 m ahead; ground truth that has no depth there (stereo
+    # unmatched): every path the wall blocks is a label disagreement (task error), and none is
+    # a missed obstacle (the ground truth calls nothing colliding).
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    cfg = D.IntrospectionDataConfig(min_pixels=10)
+    paths, _ = trajectory_library(cfg.library)
+    idepth = np.full((1, 48, 64), 1 / 1.5, np.float32)
+    out = PerceptionOutput(idepth, np.full_like(idepth, 1e-4), 0.0)
+    t = D.sequence_targets(out, np.zeros((1, 48, 64), np.float32), K, paths, cfg)
+    assert not t["labels_truth"].any() and t["labels"].mean() > 0.3
+    np.testing.assert_allclose(t["failure"][0], t["labels"].mean(), atol=1e-6)
+    assert t["safety"][0] == 0.0 and np.isnan(t["error"][0])  # no common pixel
+    assert np.isnan(t["failure_exact"][0])  # no exact depth given
+    # Against exact depth with the same wall: every label agrees.
+    wall = np.full((1, 48, 64), 1.5, np.float32)
+    t = D.sequence_targets(out, np.zeros((1, 48, 64), np.float32), K, paths, cfg, exact_depth=wall)
+    assert t["failure_exact"][0] == 0.0 and t["failure"][0] > 0.3
+    # The other way round: a blind perception and a wall in the ground truth: missed.
+    blind = PerceptionOutput(np.zeros_like(idepth), np.zeros_like(idepth), 0.0)
+    t = D.sequence_targets(blind, np.full((1, 48, 64), 1.5, np.float32), K, paths, cfg)
+    assert not t["labels"].any()
+    np.testing.assert_allclose(t["safety"][0], t["labels_truth"].mean(), atol=1e-6)
+
+
+def test_ground_truth_is_stereo_or_exact_depth():
+    from introspect_jax.data.sequence import InMemorySequence
+
+    rng = np.random.default_rng(0)
+    seq = InMemorySequence(
+        name="s", K=np.eye(3), image_size=(4, 3), fps=20.0, timestamps=np.arange(2) / 20.0,
+        poses=np.tile(np.eye(4), (2, 1, 1)), baseline=0.1,
+        frames=rng.random((2, 3, 4, 3)).astype(np.float32),
+        depths=np.full((2, 3, 4), 2.0, np.float32), stereo_depths=None,
+    )  # fmt: skip
+    np.testing.assert_array_equal(D.ground_truth_depth(seq, "exact"), seq.depths)
+    with pytest.raises(ValueError, match="frame 0 has no stereo depth"):
+        D.ground_truth_depth(seq, "stereo")
+    with pytest.raises(ValueError, match="ground_truth"):
+        D.IntrospectionDataConfig(ground_truth="lidar")
+
+
 def test_sequence_targets_against_a_direct_computation():
     rng = np.random.default_rng(1)
     out, stereo = _tiny_output(rng)
@@ -91,6 +139,10 @@ def test_sequence_targets_against_a_direct_computation():
         np.testing.assert_array_equal(t["labels"][i], lp)
         # A fraction of 78 paths (float32 rounding of k / 78: ~3e-8).
         np.testing.assert_allclose(t["failure"][i], np.mean(lp != ls), atol=1e-6)
+        np.testing.assert_array_equal(t["labels_truth"][i], ls)
+        free = ~lp  # missed obstacles: called free, colliding by the ground truth
+        want = (free & ls).sum() / max(free.sum(), 1)
+        np.testing.assert_allclose(t["safety"][i], want, atol=1e-6)  # k / m in float32
         both = (idep > 0) & (stereo[i] > 0)
         if both.sum() >= 10:
             ref = np.abs(idep[both] - 1.0 / stereo[i][both]).mean()
@@ -203,18 +255,34 @@ def test_train_introspection_end_to_end(smoke_run):
     assert list((run / "tb").glob("events*")) and list((run / "ckpt").iterdir())
     m = json.loads((run / "metrics.json").read_text())
     assert set(m["systems"]) == {"vo", "depth_cnn", "patch_regression"}
+    assert m["sequences"] == {"train": 1, "val": 2, "test": 1}
+    data = json.loads((run / "data.json").read_text())
+    assert [len(data[k]) for k in ("train", "val", "test")] == [1, 2, 1]
     preds = np.load(run / "predictions.npz")
+    assert len(preds["sequences"]) == m["test_frames"] and len(set(preds["sequences"])) == 1
+    scores = {"introspection", "confidence", "combination", "softmax"}
     for s, r in m["systems"].items():
-        for e in ("task", "depth"):
-            assert r[e]["frames"] + r[e]["frames_without_error"] == m["val_frames"]
-            assert set(r[e]["scores"]) == {"introspection", "confidence", "softmax"}
-            assert r[e]["oracle_area"] <= r[e]["scores"]["introspection"]["area"] + 1e-9
+        for e in ("task", "safety", "depth"):
+            assert r[e]["frames"] <= m["test_frames"] and r[e]["sequences"] == 1
+            if r[e]["scores"]:
+                assert set(r[e]["scores"]) == scores
+                g = r[e]["scores"]["introspection"]
+                assert set(g) >= {"full", "r0.1", "r0.2", "r0.3", "auroc"}
+                # One test sequence: every resample is the same sequence, a zero-width interval.
+                v = g["full"]
+                if v["value"] is not None and v["samples"]:
+                    assert v["low"] == pytest.approx(v["value"]) == pytest.approx(v["high"])
+        assert r["regressor"]["C_times_frames"] == 1.5  # the smoke preset's one candidate
+        assert set(r["regressor"]["validation_gain_by_C"]) == {"1.5"}
         assert m["timing"]["perception_s"][s] > 0
-        assert preds[s].shape == (m["val_frames"], 5)
+        assert preds[s].shape == (m["test_frames"], 7)
         assert np.all((preds[s][:, 0] >= 0) & (preds[s][:, 0] <= 1))
+        assert np.all((preds[s][:, 5] >= 0) & (preds[s][:, 5] <= 1))  # missed-obstacle share
+        assert set(m["reliability"][s]) == {"validation", "test"}
     assert m["timing"]["introspection_total_s"] > 0
     png = cv2.imread(str(run / "efr.png"))
-    assert png is not None and 1.5 < png.shape[1] / png.shape[0] < 2.2  # 2 rows x 3 panels
+    assert png is not None and 0.8 < png.shape[1] / png.shape[0] < 1.6  # 3 rows x 3 panels
+    assert cv2.imread(str(run / "reliability.png")) is not None
 
 
 def test_train_introspection_resumes_from_its_checkpoint_and_cache(smoke_run):
@@ -440,8 +508,9 @@ EUROC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc_
 @pytest.mark.slow
 @pytest.mark.skipif(not (EUROC / "mav0").is_dir(), reason="the shared EuRoC fragment is absent")
 def test_target_chain_on_a_real_euroc_recording(smoke_run):
-    """The 40 real stereo pairs of EuRoC V1_01_easy (752x480) through the whole chain, from
-    the entry point: the VO tracks every frame and every target is finite."""
+    """Real stereo pairs of EuRoC V1_01_easy (752x480; the first 8 of its 40, ``max_frames``,
+    for the suite's time) through the whole chain, from the entry point: the VO tracks every
+    frame and every target is finite."""
     import json
     import shutil
 
@@ -451,11 +520,36 @@ def test_target_chain_on_a_real_euroc_recording(smoke_run):
     run = root / "run_euroc"
     shutil.copytree(root / "run", run)  # the run's estimators and introspector, a new folder
     argv = ["--workdir", str(run), "--sequence", str(EUROC), "--no-progress"]
-    out = _load("introspect_online").main([*argv, "--set", "targets=true"])
-    assert len(out["scores"]) == 40 and all(0 <= x <= 1 for x in out["scores"])
+    out = _load("introspect_online").main([*argv, "--set", "targets=true", "--set", "max_frames=8"])
+    assert len(out["scores"]) == 8 and all(0 <= x <= 1 for x in out["scores"])
     got = json.loads((run / "targets.json").read_text())
-    assert got["vo"]["converged"] == [True] * 40
+    assert got["vo"]["converged"] == [True] * 8
+    assert all(len(t["failure"]) == 8 for t in got.values())
     for system, t in got.items():
         for k in ("failure", "error", "confidence"):
             assert np.all(np.isfinite(t[k])), (system, k)
     assert (run / "chain.png").is_file()
+
+
+def test_one_network_per_system_reuses_the_runs_targets(smoke_run):
+    # Last in this file: it rewrites the run's metrics.json (the other tests read the shared
+    # network's run). The targets and flows are the run's cache; only the networks are new.
+    import json
+
+    from introspect_jax.introspection.online import Introspector
+
+    mod, root, args, _ = smoke_run
+    # Two of the run's systems (their cached targets), two networks: the suite's time.
+    systems = '["vo","patch_regression"]'
+    res = mod.main(
+        [*args, "--set", "networks=per_system", "--set", "bootstrap=10"]
+        + ["--set", f"data.systems={systems}"]
+    )
+    run = root / "run"
+    assert res["networks"] == ["vo", "patch_regression"]
+    for s in res["networks"]:
+        intro = Introspector.load(run / "networks" / s)
+        assert intro.systems == (s,) and intro.config.model.num_classes == 3
+        assert list((run / "networks" / s / "ckpt").iterdir())
+    m = json.loads((run / "metrics.json").read_text())
+    assert set(m["systems"]) == set(res["networks"]) and m["test_frames"] == 10

@@ -259,12 +259,15 @@ SIZE = (160, 120)  # at lower resolutions SGBM is too noisy to be a useful groun
 @pytest.fixture(scope="module")
 def forests():
     """Two 12-frame training flights and a 10-frame held-out flight (other seeds), 160x120."""
+    from introspect_jax.world.flight import FlightConfig
     from introspect_jax.world.simulate import simulate_sequence
 
+    calm = FlightConfig(events=())  # short flights: the lead-in cruise only
     train = [
-        simulate_sequence(seed=s, num_frames=12, image_size=SIZE, forest="summer") for s in (0, 1)
+        simulate_sequence(seed=s, num_frames=12, image_size=SIZE, forest="summer", flight=calm)
+        for s in (0, 1)
     ]
-    test = simulate_sequence(seed=2, num_frames=10, image_size=SIZE, forest="summer")
+    test = simulate_sequence(seed=2, num_frames=10, image_size=SIZE, forest="summer", flight=calm)
     return train, test
 
 

@@ -62,7 +62,7 @@ def test_wall_blocks_exactly_the_trajectories_that_reach_it():
     K = _intrinsics(w, h, 120.0)
     depth = np.full((h, w), z0, np.float32)
     paths, _ = P.trajectory_library()
-    cfg = P.CollisionConfig(block=2, max_range=20.0)
+    cfg = P.CollisionConfig(block=2, max_range=20.0, min_support=1)
     got = np.asarray(P.label_depth(depth, K, paths, cfg=cfg))
     reach = z0 - paths[..., 2].max(-1)  # distance from each path to the plane z = z0
     r = cfg.vehicle_radius + cfg.margin
@@ -93,7 +93,7 @@ def test_pole_blocks_paths_passing_near_it_against_numpy_reference():
     t = np.where(disc >= 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), 0.0)
     depth = np.repeat(t[None, :], h, 0).astype(np.float32)
     paths, _ = P.trajectory_library()
-    cfg = P.CollisionConfig(block=1)
+    cfg = P.CollisionConfig(block=1, min_support=1)
     got = np.asarray(P.label_depth(depth, K, paths, cfg=cfg))
     # Numpy reference: every pixel's point, brute-force distances.
     vv, uu = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
@@ -256,11 +256,70 @@ def test_labels_from_exact_and_stereo_depth_agree_on_clean_frames_not_on_corrupt
             continue  # a frame where every (or no) trajectory collides tells nothing
         ours = P.label_depth(exact, seq.K, lib.paths)
         clean.append(float(targets.trajectory_agreement(ours, ref)))
-        # A perception whose depth is off by a log-normal factor (sigma 0.7) per pixel.
-        corrupted = exact * np.exp(rng.normal(0.0, 0.7, exact.shape)).astype(np.float32)
+        # A perception whose depth is off by a log-normal factor (sigma 0.7) per 8 x 8 block
+        # (coherent surfaces of wrong depth: what the support test cannot remove).
+        factor = np.kron(np.exp(rng.normal(0.0, 0.7, (15, 20))), np.ones((8, 8)))
+        corrupted = (exact * factor).astype(np.float32)
         wrong = P.label_depth(corrupted, seq.K, lib.paths)
         bad.append(float(targets.trajectory_agreement(wrong, ref)))
     assert len(clean) >= 2
     assert np.mean(clean) > 0.8, clean
     assert np.mean(bad) < 0.5, bad
     assert min(clean) > max(bad)
+
+
+def _supported_nearest(depth, b, k, rel):
+    """Numpy reference of the obstacle depth per block: the nearest depth with at least k of
+    the block's valid depths in [d, d (1 + rel)] (inf when none)."""
+    h, w = depth.shape[0] // b, depth.shape[1] // b
+    out = np.full((h, w), np.inf)
+    for r in range(h):
+        for c in range(w):
+            v = depth[r * b : (r + 1) * b, c * b : (c + 1) * b].ravel()
+            v = v[v > 0]
+            for d in np.sort(v):
+                if np.sum((v >= d) & (v <= d * (1 + rel))) >= k:
+                    out[r, c] = d
+                    break
+    return out
+
+
+@pytest.mark.parametrize("k,rel", [(1, 0.1), (3, 0.1), (12, 0.1), (12, 0.3)])
+def test_obstacle_depth_is_the_nearest_supported_depth_against_numpy(k, rel):
+    rng = np.random.default_rng(k)
+    w, h = 48, 32
+    K = _intrinsics(w, h, 40.0)
+    # Surfaces at a few depths, holes, and lone near outliers.
+    depth = np.repeat(np.repeat(rng.uniform(1.0, 6.0, (4, 6)), 8, 0), 8, 1)
+    depth = depth * np.exp(rng.normal(0, 0.03, depth.shape))
+    depth[rng.random(depth.shape) < 0.4] = 0.0
+    depth[rng.random(depth.shape) < 0.02] = 0.3
+    depth = depth.astype(np.float32)
+    cfg = P.CollisionConfig(block=8, min_support=k, support_rel=rel, max_range=20.0)
+    pts, valid = P.depth_to_obstacles(depth, K, cfg)
+    ref = _supported_nearest(depth, 8, k, rel)
+    z = np.asarray(pts)[:, 2].reshape(ref.shape)
+    np.testing.assert_array_equal(np.asarray(valid).reshape(ref.shape), np.isfinite(ref))
+    # The same float32 value is selected (sorting is exact); only the product d (1 + rel)
+    # could round differently, on values this test does not produce within 1 ulp.
+    np.testing.assert_array_equal(z[np.isfinite(ref)], ref[np.isfinite(ref)].astype(np.float32))
+
+
+def test_a_lone_near_outlier_blocks_nothing_with_the_default_support():
+    w, h = 160, 120
+    K = _intrinsics(w, h, 123.0)
+    depth = np.zeros((h, w), np.float32)
+    paths, _ = P.trajectory_library()
+    depth[60, 80] = 1.0  # one pixel 1 m ahead, on the straight path
+    default = P.CollisionConfig()
+    assert not np.asarray(P.label_depth(depth, K, paths, cfg=default)).any()
+    nearest = P.CollisionConfig(min_support=1)
+    assert np.asarray(P.label_depth(depth, K, paths, cfg=nearest))[0]
+    # A surface (an 8 x 8 patch) at the same place blocks with the default.
+    depth[56:64, 80:88] = 1.0
+    assert np.asarray(P.label_depth(depth, K, paths, cfg=default))[0]
+
+
+def test_min_support_above_the_block_is_refused():
+    with pytest.raises(ValueError, match="min_support"):
+        P.CollisionConfig(block=2, min_support=5)

@@ -21,7 +21,7 @@ from introspect_jax.world import (
     simulate_sequence,
 )
 from introspect_jax.world import effects as fx
-from introspect_jax.world.flight import camera_pose, camera_velocities, so3_log
+from introspect_jax.world.flight import SEGMENT_LABELS, camera_pose, camera_velocities, so3_log
 from introspect_jax.world.forest import clear_around_path, point_segment_distance
 from introspect_jax.world.render import BUSH, CROWN, GROUND, SKY, TRUNK, make_scene, stereo_poses
 
@@ -460,7 +460,9 @@ def test_flight_is_smooth_collision_free_and_has_all_segments():
     cfg = FlightConfig()
     fl = generate_flight(forest, cfg, 1400, np.random.default_rng(2))
     labels = np.array(fl.labels)
-    assert set(labels) == {"cruise", "fast_yaw", "pure_rotation", "climb", "open_ground"}
+    assert set(labels) <= set(SEGMENT_LABELS)
+    # Every mode appears (a close pass whose trunk cannot be placed is flown as cruise).
+    assert set(labels) >= set(SEGMENT_LABELS) - {"close_pass"}
     p = fl.T_w_c[:, :3, 3]
     speed = np.linalg.norm(np.diff(p, axis=0), axis=-1) * cfg.fps
     cruise = (labels[1:] == "cruise") & (labels[:-1] == "cruise")
@@ -616,13 +618,15 @@ def test_make_forest_writes_splits_and_resumes(tmp_path):
     assert mod.main(argv) == 0
     train = (out / "train.txt").read_text().split()
     val = (out / "val.txt").read_text().split()
-    assert train == ["seq_0000_summer", "seq_0001_winter"] and val == ["seq_0002_high_density"]
-    seq = read_sequence(out / val[0])
+    test = (out / "test.txt").read_text().split()
+    assert train == ["seq_0000_summer"] and val == ["seq_0001_winter", "seq_0002_high_density"]
+    assert test == ["seq_0003_low_density"]
+    seq = read_sequence(out / val[1])
     assert len(seq) == 3 and seq.meta["split"] == "val" and seq.meta["preset"] == "high_density"
     stamp = (out / train[0] / "rgb" / "000000.png").stat().st_mtime_ns
-    (out / train[1] / "meta.json").unlink()  # as if killed before finishing
+    (out / val[0] / "meta.json").unlink()  # as if killed before finishing
     assert mod.main(argv) == 0
     info = json.loads((out / "dataset.json").read_text())
-    assert info["skipped"] == 2
+    assert info["skipped"] == 3
     assert (out / train[0] / "rgb" / "000000.png").stat().st_mtime_ns == stamp
-    assert (out / train[1] / "meta.json").is_file()
+    assert (out / val[0] / "meta.json").is_file()

@@ -104,6 +104,46 @@ class InMemorySequence:
         return None if d is None else np.asarray(d, np.float32)
 
 
+class FirstFrames:
+    """The first ``n`` frames of a sequence, as a :class:`Sequence` (a view: frames are read
+    from it; ``timestamps`` and ``poses`` cut to ``n``; everything else is the sequence's)."""
+
+    def __init__(self, sequence: Sequence, n: int):
+        self._seq = sequence
+        self._n = max(0, min(int(n), len(sequence)))
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getattr__(self, name):
+        return getattr(self._seq, name)
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        return np.asarray(self._seq.timestamps)[: self._n]
+
+    @property
+    def poses(self) -> np.ndarray:
+        return np.asarray(self._seq.poses)[: self._n]
+
+    def _check(self, i: int) -> int:
+        if not -self._n <= i < self._n:
+            raise IndexError(f"{self._seq.name}: frame {i} out of range (0..{self._n - 1})")
+        return i % self._n
+
+    def rgb(self, i: int) -> np.ndarray:
+        return self._seq.rgb(self._check(i))
+
+    def grey(self, i: int) -> np.ndarray:
+        return self._seq.grey(self._check(i))
+
+    def depth(self, i: int) -> np.ndarray | None:
+        return self._seq.depth(self._check(i))
+
+    def stereo_depth(self, i: int) -> np.ndarray | None:
+        return self._seq.stereo_depth(self._check(i))
+
+
 def sequence_identity(seq: Sequence) -> str:
     """A content hash of a sequence: what every cache made from it is keyed by.
 

@@ -17,6 +17,9 @@ from introspect_jax.train.optim import OptimConfig
 from introspect_jax.world.dataset import DatasetConfig
 
 MODES = ("two_stage", "joint")
+FLOW_MEANS = ("keep", "subtract")
+REGRESSOR_FITS = ("validation", "train")
+NETWORKS = ("shared", "per_system")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +36,9 @@ class IntrospectionConfig(Config):
         "workers": ">= 0",
         "prefetch": ">= 0",
         "eval_batch": ">= 1",
+        "failure_event": "[0, 1)",
+        "calibration_folds": ">= 2",
+        "bootstrap": ">= 0",
     }
 
     data: IntrospectionDataConfig = IntrospectionDataConfig()
@@ -45,10 +51,18 @@ class IntrospectionConfig(Config):
     # edges on f = 1 - y per system; empty = the training frames' quantiles (set at the start).
     failure_classes: int = 3
     bin_edges: tuple[tuple[float, ...], ...] = ()
-    # Horizontal flips of frame and flow stack in training (a mirrored forest is as hard).
-    flip: bool = True
+    # Horizontal flips of frame and flow stack in training. Off by default: the target is not
+    # mirror-symmetric (the camera banks into turns, the sun and the trajectory set are not).
+    flip: bool = False
+    # The flow stack's mean displacement: "keep" (the global motion, the paper's rotation cue
+    # of Fig. 7, reaches the network) or "subtract" (per channel, as in action pretraining).
+    flow_mean: str = "keep"
     # "two_stage": softmax network, then hinge regressors on frozen fc8; "joint": one step.
     mode: str = "two_stage"
+    # "shared": one network for every system (one softmax head and regressor per system, the
+    # multi-task version); "per_system": one network per system (the paper's), trained in
+    # <workdir>/networks/<system> with its own checkpoints and online introspector.
+    networks: str = "shared"
     # Hinge regressor: C (scikit-learn's: it multiplies the hinge *sum* over the training
     # frames, so scale it as 1 / frames; C x frames ~ 1.5 worked best on the demo data,
     # measured against 1.0 and joint training), epsilon (of the failure score), and the
@@ -56,6 +70,21 @@ class IntrospectionConfig(Config):
     C: float = 0.003
     epsilon: float = 0.02
     hinge_weight: float = 1.0
+    # Two-stage regressors: fitted on the validation frames' fc8 (out of the network's
+    # training sample; "validation") or on the training frames' (the paper's order, in-sample
+    # features; "train"). C is chosen among C_times_frames / (fitting frames) on validation
+    # (out-of-fold gain on the task error, folds by sequence).
+    regressor_fit: str = "validation"
+    C_times_frames: tuple[float, ...] = (0.5, 1.5, 5.0)
+    # The score is calibrated on validation sequences (isotonic, out-of-fold raw values by
+    # calibration_folds sequence folds) to the probability of the failure event
+    # "task failure 1 - y > failure_event", so threshold 0.5 reads "more likely than not".
+    failure_event: float = 0.2
+    calibration_folds: int = 3
+    # Reporting: bootstrap resamples of the test sequences for the 95 % intervals, and the
+    # rejection rates at which gains are reported besides the whole curve.
+    bootstrap: int = 1000
+    rejection_rates: tuple[float, ...] = (0.1, 0.2, 0.3)
     # Alert threshold on the score (the paper's 0.5).
     threshold: float = 0.5
     # Normalisation of the frame for the spatial stack ("unit", "caffe", "torchvision"); set
@@ -71,6 +100,18 @@ class IntrospectionConfig(Config):
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
+        if self.flow_mean not in FLOW_MEANS:
+            raise ValueError(f"flow_mean must be one of {FLOW_MEANS}, got {self.flow_mean!r}")
+        if self.networks not in NETWORKS:
+            raise ValueError(f"networks must be one of {NETWORKS}, got {self.networks!r}")
+        if self.regressor_fit not in REGRESSOR_FITS:
+            raise ValueError(
+                f"regressor_fit must be one of {REGRESSOR_FITS}, got {self.regressor_fit!r}"
+            )
+        if not self.C_times_frames or min(self.C_times_frames) <= 0:
+            raise ValueError(f"C_times_frames must be positive values, got {self.C_times_frames}")
+        if any(not 0 < r < 1 for r in self.rejection_rates):
+            raise ValueError(f"rejection_rates must lie in (0, 1), got {self.rejection_rates}")
         if self.failure_classes < 2:
             raise ValueError("failure_classes must be >= 2")
         for e in self.bin_edges:

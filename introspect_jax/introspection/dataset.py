@@ -4,13 +4,27 @@ For every sequence and every perception system the perception runs **once** and 
 per-frame records, cached as ``<cache>/targets/<system>/<sequence>.npz``:
 
 * ``failure`` = 1 - y_i, where y_i is the paper's task score: the fraction of the 78 library
-  trajectories whose collision label from the perception's depth equals the label from stereo
-  depth (:func:`introspect_jax.introspection.targets.trajectory_agreement`);
-* ``error``: mean |inverse depth - 1 / stereo depth| on the pixels where both exist (1/m), the
-  error of the EFR evaluation ("mean reconstruction error w.r.t. stereo"); NaN on frames with
-  fewer than ``min_pixels`` such pixels (left out of the EFR, and counted);
+  trajectories whose collision label from the perception's depth equals the label from the
+  ground-truth depth (:func:`introspect_jax.introspection.targets.trajectory_agreement`);
+* ``safety``: the share of the trajectories the perception calls free that the ground truth
+  says collide (missed obstacles, :func:`~introspect_jax.introspection.targets.missed_obstacles`;
+  0 when it calls none free);
+* ``error``: mean |inverse depth - 1 / ground-truth depth| on the pixels where both exist
+  (1/m), the error of the EFR evaluation ("mean reconstruction error w.r.t. stereo"); NaN on
+  frames with fewer than ``min_pixels`` such pixels (left out of the EFR, and counted);
+* ``failure_exact``: the task failure against the sequence's exact depth where it has one
+  (simulated data; NaN otherwise): how well each perception works, stereo's own errors aside;
 * ``confidence``: the perception's own mean per-pixel inverse-depth variance (the baseline);
 * the two label sets, and the estimator's seconds per frame.
+
+The ground truth (``ground_truth``) is the sequence's stereo depth (the paper's: its stereo rig
+recorded it; default) or its exact depth (``"exact"``, simulated data only). Both sides of a
+label go through the same planner test (:func:`~introspect_jax.planning.collision.
+label_depth_batch`, ``collision``): where the ground truth has no depth (stereo unmatched, sky)
+a block is **unknown**, and unknown blocks are free space for both the perception and the
+ground truth (``CollisionConfig.unknown="free"``, the default): a trajectory is labelled
+colliding only by depth someone measured. The ground truth is read for labels only: the
+perception systems get the frames (and, for the VO, its start) and nothing else.
 
 Every target file records what it was made from: the estimator's settings, the sequences it
 was fitted on, and the identity of the data (:func:`introspect_jax.data.sequence.
@@ -64,7 +78,11 @@ from introspect_jax.planning.library import LibraryConfig, trajectory_library
 from introspect_jax.vo.pipeline import VOConfig
 
 SYSTEMS = ("vo", "depth_cnn", "patch_regression")
-TARGET_KEYS = ("failure", "error", "confidence", "labels", "labels_stereo", "pixels")
+TARGET_KEYS = (
+    "failure", "safety", "failure_exact", "error", "confidence", "labels", "labels_truth",
+    "pixels",
+)  # fmt: skip
+GROUND_TRUTHS = ("stereo", "exact")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,14 +105,18 @@ class IntrospectionDataConfig(Config):
     flow_length: int = 10
     # Network input side S (frame and flow stack are resized to S x S).
     image_size: int = 115
-    # Flow extraction.
-    extract: ExtractConfig = ExtractConfig(workers=1)
+    # Flow extraction; lossless levels (png), so the stored flow equals the online
+    # introspector's quantised flow (jpg would add a training-only compression error).
+    extract: ExtractConfig = ExtractConfig(workers=1, fmt="png")
     # Collision labels (the same for perception and stereo depth).
     collision: CollisionConfig = CollisionConfig()
     # The 78-trajectory library.
     library: LibraryConfig = LibraryConfig()
     # Frames with fewer common pixels get a NaN error (kept for training, not for the EFR).
     min_pixels: int = 50
+    # The depth the labels come from: "stereo" (the sequence's stereo depth, the paper's) or
+    # "exact" (its exact depth; simulated data). Unknown ground truth is free space (module doc).
+    ground_truth: str = "stereo"
     # Cross-fitting folds of the learned estimators' training targets (<= 1: in-sample).
     crossfit_folds: int = 2
     # The three estimators.
@@ -108,6 +130,11 @@ class IntrospectionDataConfig(Config):
             raise ValueError(f"systems: unknown {bad}; choose from {SYSTEMS}")
         if self.flow_length < 1 or self.image_size < 1:
             raise ValueError("flow_length and image_size must be >= 1")
+        if self.ground_truth not in GROUND_TRUTHS:
+            raise ValueError(
+                f"IntrospectionDataConfig.ground_truth must be one of {GROUND_TRUTHS}, "
+                f"got {self.ground_truth!r}"
+            )
 
     @property
     def flow_scale(self) -> tuple[float, float]:
@@ -126,61 +153,123 @@ def inverse_to_depth(idepth: np.ndarray) -> np.ndarray:
 
 def sequence_targets(
     out: PerceptionOutput,
-    stereo_depth: np.ndarray,
+    truth_depth: np.ndarray,
     K: np.ndarray,
     paths: np.ndarray,
     cfg: IntrospectionDataConfig,
     *,
+    exact_depth: np.ndarray | None = None,
+    labels_truth: np.ndarray | None = None,
+    labels_exact: np.ndarray | None = None,
     chunk: int = 16,
 ) -> dict[str, np.ndarray]:
-    """Per-frame targets of one perception output against stereo depth.
+    """Per-frame targets of one perception output against the ground-truth depth.
 
     Args:
       out: the perception's (N, H, W) inverse depth and variance.
-      stereo_depth: float32 (N, H, W) metres, 0 invalid.
+      truth_depth: float32 (N, H, W) ground-truth depth (``cfg.ground_truth``), metres,
+        0 unknown (free space in the labels, as for the perception).
       K: (3, 3) intrinsics.
       paths: (T, S, 3) library.
+      exact_depth: optional float32 (N, H, W) exact depth (metres, 0 = sky) for
+        ``failure_exact`` (NaN without it).
+      labels_truth, labels_exact: optional bool (N, T), :func:`depth_labels` of
+        ``truth_depth`` / ``exact_depth`` already computed (they are the same for every
+        perception system of a sequence).
     Returns:
-      ``failure`` (N,) in [0, 1], ``error`` (N,) 1/m (NaN: too few pixels), ``confidence``
-      (N,) 1/m^2, ``labels`` / ``labels_stereo`` bool (N, T), ``pixels`` int32 (N,).
+      ``failure`` (N,) in [0, 1], ``safety`` (N,) in [0, 1], ``failure_exact`` (N,),
+      ``error`` (N,) 1/m (NaN: too few pixels), ``confidence`` (N,) 1/m^2, ``labels`` /
+      ``labels_truth`` bool (N, T), ``pixels`` int32 (N,).
     """
     import jax.numpy as jnp
 
     from introspect_jax.introspection.metrics import confidence_baseline
-    from introspect_jax.introspection.targets import idepth_error, trajectory_agreement
+    from introspect_jax.introspection.targets import (
+        idepth_error,
+        missed_obstacles,
+        trajectory_agreement,
+    )
 
     n = len(out.idepth)
-    if stereo_depth.shape != out.idepth.shape:
+    if truth_depth.shape != out.idepth.shape:
         raise ValueError(
-            f"stereo depth {stereo_depth.shape} and perception {out.idepth.shape} differ"
+            f"ground-truth depth {truth_depth.shape} and perception {out.idepth.shape} differ"
         )
     res: dict[str, list] = {k: [] for k in TARGET_KEYS}
     for s in range(0, n, chunk):
         idep = out.idepth[s : s + chunk]
-        st = stereo_depth[s : s + chunk]
+        gt = truth_depth[s : s + chunk]
         lp = np.asarray(label_depth_batch(inverse_to_depth(idep), K, paths, cfg=cfg.collision))
-        ls = np.asarray(label_depth_batch(st, K, paths, cfg=cfg.collision))
-        err, count = idepth_error(idep, st, min_pixels=cfg.min_pixels)
+        lt = (
+            np.asarray(label_depth_batch(gt, K, paths, cfg=cfg.collision))
+            if labels_truth is None
+            else labels_truth[s : s + chunk]
+        )
+        err, count = idepth_error(idep, gt, min_pixels=cfg.min_pixels)
         conf = confidence_baseline(
             jnp.asarray(out.idepth_var[s : s + chunk]), jnp.asarray(idep > 0)
         )
-        res["failure"].append(1.0 - np.asarray(trajectory_agreement(lp, ls)))
+        res["failure"].append(1.0 - np.asarray(trajectory_agreement(lp, lt)))
+        res["safety"].append(np.asarray(missed_obstacles(lp, lt)))
+        if exact_depth is None and labels_exact is None:
+            res["failure_exact"].append(np.full(len(idep), np.nan, np.float32))
+        else:
+            le = (
+                np.asarray(
+                    label_depth_batch(exact_depth[s : s + chunk], K, paths, cfg=cfg.collision)
+                )
+                if labels_exact is None
+                else labels_exact[s : s + chunk]
+            )
+            res["failure_exact"].append(1.0 - np.asarray(trajectory_agreement(lp, le)))
         res["error"].append(np.asarray(err))
         res["confidence"].append(np.asarray(conf))
         res["labels"].append(lp)
-        res["labels_stereo"].append(ls)
+        res["labels_truth"].append(lt)
         res["pixels"].append(np.asarray(count))
     return {k: np.concatenate(v).astype(v[0].dtype) for k, v in res.items()}
 
 
-def _stereo(seq) -> np.ndarray:
+def depth_labels(depth, K, paths, cfg: IntrospectionDataConfig, *, chunk: int = 16):
+    """bool (N, T) collision labels of the library against each depth map (N, H, W), or None
+    for None (the planner's test, ``cfg.collision``)."""
+    if depth is None:
+        return None
+    return np.concatenate(
+        [
+            np.asarray(label_depth_batch(depth[s : s + chunk], K, paths, cfg=cfg.collision))
+            for s in range(0, len(depth), chunk)
+        ]
+    )
+
+
+def ground_truth_depth(seq, kind: str = "stereo") -> np.ndarray:
+    """float32 (N, H, W) ground-truth depth of every frame (metres, 0 unknown): the stereo
+    depth (``"stereo"``) or the exact depth (``"exact"``); a ValueError names the sequence and
+    frame that has none. For labels and evaluation only."""
+    if kind not in GROUND_TRUTHS:
+        raise ValueError(f"ground truth must be one of {GROUND_TRUTHS}, got {kind!r}")
+    read = seq.stereo_depth if kind == "stereo" else seq.depth
     out = []
     for i in range(len(seq)):
-        d = seq.stereo_depth(i)
+        d = read(i)
         if d is None:
             raise ValueError(
-                f"sequence {seq.name}: frame {i} has no stereo depth (the targets need it)"
+                f"sequence {seq.name}: frame {i} has no {kind} depth (the targets need it; "
+                f"IntrospectionDataConfig.ground_truth={kind!r})"
             )
+        out.append(np.asarray(d, np.float32))
+    return np.stack(out)
+
+
+def exact_depth_or_none(seq) -> np.ndarray | None:
+    """float32 (N, H, W) exact depth of every frame, or None when a frame has none (real
+    recordings without a depth sensor). For labels only."""
+    out = []
+    for i in range(len(seq)):
+        d = seq.depth(i)
+        if d is None:
+            return None
         out.append(np.asarray(d, np.float32))
     return np.stack(out)
 
@@ -288,7 +377,7 @@ def build_targets(
     for system, fit_on in parallel.process_share(fits):
         _estimator(system, cfg, fit_on, seqs, ids, cache, progress=progress)  # fitted, saved
     parallel.barrier("targets: estimators")
-    stereo: dict[str, np.ndarray] = {}
+    truth: dict[str, np.ndarray] = {}
     current, est = None, None
     for system, fit_on, name in tqdm(
         parallel.process_share(todo), desc="targets", disable=not progress, leave=False
@@ -299,9 +388,15 @@ def build_targets(
             est = _estimator(system, cfg, fit_on, seqs, ids, cache, progress=progress)
         seq = seqs[name]
         res = est.run(seq, progress=False)
-        if name not in stereo:
-            stereo[name] = _stereo(seq)
-        t = sequence_targets(res, stereo[name], np.asarray(seq.K), paths, cfg)
+        K = np.asarray(seq.K)
+        if name not in truth:  # the ground truth's labels, once per sequence
+            gt, exact = ground_truth_depth(seq, cfg.ground_truth), exact_depth_or_none(seq)
+            truth[name] = dict(
+                truth_depth=gt,
+                labels_truth=depth_labels(gt, K, paths, cfg),
+                labels_exact=depth_labels(exact, K, paths, cfg),
+            )
+        t = sequence_targets(res, K=K, paths=paths, cfg=cfg, **truth[name])
         meta = {
             "system": system,
             "sequence": name,
@@ -335,6 +430,7 @@ def _target_settings(system: str, cfg: IntrospectionDataConfig) -> dict[str, Any
                 "collision": cfg.collision.to_dict(),
                 "library": cfg.library.to_dict(),
                 "min_pixels": cfg.min_pixels,
+                "ground_truth": cfg.ground_truth,
             }
         )
     )
@@ -390,7 +486,8 @@ def sequence_targets_with_run(
     ``cache_dir`` that :func:`build_targets` wrote). ``seq`` needs stereo depth (the targets).
     ``train`` (``{name: sequence_identity}`` of the run's training sequences, its
     ``data.json``) names that fit exactly; without it the cache's record of the widest fit made
-    with this config's settings is taken.
+    with this config's settings is taken. ``seq`` needs the ground truth of
+    ``cfg.ground_truth`` (stereo or exact depth) for the targets.
 
     Returns:
       ``{system: (targets, perception output)}`` (keys of :func:`sequence_targets`; the VO's
@@ -400,7 +497,8 @@ def sequence_targets_with_run(
     """
     cache = Path(cache_dir)
     paths, _ = trajectory_library(cfg.library)
-    stereo = _stereo(seq)
+    truth = ground_truth_depth(seq, cfg.ground_truth)
+    exact = exact_depth_or_none(seq)
     out = {}
     for system in cfg.systems:
         if system == "vo":
@@ -423,7 +521,7 @@ def sequence_targets_with_run(
             folder = _estimator_folder(cache, system, best["fitted_on"], best["fit_ids"])
             est = make_perception(system, config=getattr(cfg, system)).load(folder)
         res = est.run(seq, progress=progress)
-        t = sequence_targets(res, stereo, np.asarray(seq.K), paths, cfg)
+        t = sequence_targets(res, truth, np.asarray(seq.K), paths, cfg, exact_depth=exact)
         if getattr(est, "last_run", None) is not None:  # the VO: which frames were tracked
             t["converged"] = np.asarray(est.last_run.converged, bool)
         out[system] = (t, res)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -405,3 +406,96 @@ def evaluate_scores(
         "oracle_aurc": float(oracle_aurc),
         "scores": out,
     }
+
+
+# --------------------------------------------------------------------------------------------
+# Gains at fixed rejection rates, and intervals by a bootstrap over sequences.
+
+
+def kept_mean_error(errors: ArrayLike, failure_scores: ArrayLike, rate: float) -> float:
+    """Mean error of the frames kept after rejecting the highest-scored fraction ``rate`` in
+    [0, 1) (ties and the fractional frame rejected proportionally, as :func:`efr_curve`)."""
+    if not 0.0 <= rate < 1.0:
+        raise ValueError(f"rate must be in [0, 1), got {rate}")
+    e, s = _validate(errors, {"failure_scores": failure_scores}, nan_policy="raise")
+    counts, sums = _cumulative_by_score(e, s["failure_scores"])
+    kept = (1.0 - rate) * e.shape[0]
+    return float(np.interp(kept, counts, sums) / kept)
+
+
+def gain_at_rejection(errors: ArrayLike, failure_scores: ArrayLike, rate: float) -> float:
+    """``(chance - ours) / (chance - oracle)`` of the kept frames' mean error after rejecting
+    the fraction ``rate``: 0 = chance, 1 = oracle; NaN when the oracle equals chance there."""
+    e = _as_1d(errors, "errors")
+    chance = float(np.mean(e))
+    oracle = kept_mean_error(e, e, rate)
+    ours = kept_mean_error(e, failure_scores, rate)
+    return normalised_gain(ours, chance, oracle)
+
+
+def score_gains(
+    errors: ArrayLike,
+    failure_scores: ArrayLike,
+    *,
+    rates=(0.1, 0.2, 0.3),
+    num_points: int = 101,
+) -> dict[str, float]:
+    """``{"full": normalised EFR gain over the whole range, "r0.1": gain at 10 % rejection,
+    ...}`` of one score (NaN where undefined)."""
+    e = _as_1d(errors, "errors")
+    s = _as_1d(failure_scores, "failure_scores")
+    ours = curve_area(*efr_curve(e, s, num_points=num_points))
+    chance = curve_area(*chance_curve(e, num_points=num_points))
+    oracle = curve_area(*oracle_curve(e, num_points=num_points))
+    out = {"full": normalised_gain(ours, chance, oracle)}
+    for r in rates:
+        out[f"r{r:g}"] = gain_at_rejection(e, s, r)
+    return out
+
+
+def bootstrap_groups(
+    groups: ArrayLike,
+    statistic,
+    *,
+    num_samples: int = 1000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Percentile bootstrap over groups (e.g. sequences: frames of a sequence are not
+    independent, so whole sequences are resampled with replacement).
+
+    Args:
+      groups: (N,) the group of each frame (any hashable values).
+      statistic: ``index (M,) int -> {name: float}``: the statistics of the frames
+        ``index`` (a resample: repeated groups repeat their frames).
+      num_samples: bootstrap resamples; level: the interval's coverage.
+    Returns:
+      ``{name: {"value": on all frames, "low", "high": the interval, "samples": resamples
+      where the statistic was finite}}``.
+    """
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    g = np.asarray(groups)
+    names, inv = np.unique(g, return_inverse=True)
+    members = [np.flatnonzero(inv == k) for k in range(len(names))]
+    full = statistic(np.arange(len(g)))
+    rng = np.random.default_rng(seed)
+    draws: dict[str, list[float]] = {k: [] for k in full}
+    for _ in range(int(num_samples)):
+        pick = rng.integers(len(members), size=len(members))
+        res = statistic(np.concatenate([members[k] for k in pick]))
+        for k, v in res.items():
+            if v is not None and np.isfinite(v):
+                draws[k].append(float(v))
+    a = (1.0 - level) / 2.0
+    out = {}
+    for k, v in full.items():
+        d = np.asarray(draws[k])
+        lo, hi = np.quantile(d, [a, 1.0 - a]) if len(d) else (np.nan, np.nan)
+        out[k] = {
+            "value": _json_float(float(v)) if v is not None else None,
+            "low": _json_float(float(lo)),
+            "high": _json_float(float(hi)),
+            "samples": int(len(d)),
+        }
+    return out

@@ -16,8 +16,10 @@ failure level: "better than usual", "usual", "worse than usual" for that percept
 Inputs (:func:`prepare_inputs`): the uint8 frame becomes float with the normalisation of the
 spatial weights (``"caffe"``: BGR x 255 minus the ImageNet mean; ``"torchvision"``: RGB minus
 mean over std; ``"unit"``: RGB - 0.5 when training from scratch); the uint8 flow stack is
-dequantised (bound 20 px), its vectors scaled to the S x S image, and the mean flow of every
-channel subtracted (as in the temporal stack's pretraining).
+dequantised (bound 20 px) and its vectors scaled to the S x S image; its mean displacement is
+kept (``flow_mean="keep"``, the default: the global motion carries the camera's rotation, the
+paper's Fig. 7 cue) or each channel's mean subtracted (``"subtract"``, as in the temporal
+stack's action pretraining).
 """
 
 from __future__ import annotations
@@ -69,8 +71,10 @@ def prepare_inputs(
     flow_scale: tuple[float, float],
     normalisation: str = "unit",
     bound: float = DEFAULT_BOUND,
+    flow_mean: str = "keep",
 ) -> tuple[jax.Array, jax.Array]:
-    """uint8 frames (N, S, S, 3) and flow stacks (N, S, S, 2L) -> the network's float inputs."""
+    """uint8 frames (N, S, S, 3) and flow stacks (N, S, S, 2L) -> the network's float inputs
+    (``flow_mean``: ``"keep"`` or ``"subtract"`` each channel's mean displacement)."""
     x = jnp.asarray(frame, jnp.float32) / 255.0
     per_channel = lambda v: jnp.asarray(v).reshape((1,) * (x.ndim - 1) + (-1,))
     if normalisation == "caffe":
@@ -83,7 +87,12 @@ def prepare_inputs(
         raise ValueError(f"normalisation must be one of {NORMALISATIONS}, got {normalisation!r}")
     f = from_levels(jnp.asarray(flow), bound)
     scale = jnp.tile(jnp.asarray(flow_scale, jnp.float32), f.shape[-1] // 2)
-    return x, subtract_mean_displacement(f * scale.reshape((1,) * (f.ndim - 1) + (-1,)))
+    f = f * scale.reshape((1,) * (f.ndim - 1) + (-1,))
+    if flow_mean == "subtract":
+        return x, subtract_mean_displacement(f)
+    if flow_mean != "keep":
+        raise ValueError(f"flow_mean must be 'keep' or 'subtract', got {flow_mean!r}")
+    return x, f
 
 
 def init_regressors(systems: Sequence[str], dim: int) -> dict[str, dict[str, jax.Array]]:
@@ -100,12 +109,16 @@ def make_forward(
     flow_scale,
     normalisation,
     bound: float = DEFAULT_BOUND,
+    flow_mean: str = "keep",
 ):
     """``forward(net_params, batch, key, train) -> (logits (N, systems, bins), fc8 (N, d))``;
-    ``bound`` is the flow store's quantisation bound (``IntrospectionDataConfig.extract.bound``)."""
+    ``bound`` is the flow store's quantisation bound (``IntrospectionDataConfig.extract.bound``),
+    ``flow_mean`` as in :func:`prepare_inputs` (``IntrospectionConfig.flow_mean``)."""
 
     def forward(net_params, batch, key, train):
-        x, f = prepare_inputs(batch["frame"], batch["flow"], flow_scale, normalisation, bound)
+        x, f = prepare_inputs(
+            batch["frame"], batch["flow"], flow_scale, normalisation, bound, flow_mean
+        )
         rngs = {"dropout": key} if train else {}
         logits, inter = model.apply({"params": net_params}, x, f, train=train, rngs=rngs)
         return logits.reshape((-1, num_systems, num_bins)), inter["fc8"]

@@ -88,6 +88,9 @@ def read_introspector_config(run_dir: str | os.PathLike) -> IntrospectionConfig:
 
     mfile = Path(run_dir) / INTROSPECTOR_META
     meta = read_meta(mfile, written_by="train with train_introspection.py")
+    if isinstance(meta, dict) and "flow_mean" not in meta:
+        # Written before flow_mean existed: those networks were trained on mean-subtracted flow.
+        meta = {**meta, "flow_mean": "subtract"}
     try:
         return IntrospectionConfig.from_dict(meta)
     except (TypeError, ValueError) as e:
@@ -179,6 +182,7 @@ class Introspector:
             config.data.flow_scale,
             config.normalisation,
             config.data.extract.bound,
+            config.flow_mean,
         )
         self._step = jax.jit(self._pure_step)
         if config.data.extract.method != "tvl1":

@@ -3,6 +3,8 @@
 * :func:`trajectory_agreement` is the paper's y_i: the fraction of the library's trajectories
   whose collision label from the perception's map equals the label from stereo depth (1 =
   perfect, the planner would decide as with ground truth).
+* :func:`missed_obstacles` is the safety side of the same labels: the share of the
+  trajectories the perception calls free that the ground truth says collide.
 * :func:`idepth_error` is the continuous alternative the error-vs-failure-rate evaluation uses:
   the mean absolute inverse-depth error against stereo depth on the pixels the perception
   estimated (1/m).
@@ -28,6 +30,19 @@ def trajectory_agreement(labels_perception: ArrayLike, labels_stereo: ArrayLike)
     if a.shape != b.shape:
         raise ValueError(f"label shapes differ: {a.shape} vs {b.shape}")
     return jnp.mean((a == b).astype(jnp.float32), axis=-1)
+
+
+def missed_obstacles(labels_perception: ArrayLike, labels_truth: ArrayLike) -> jax.Array:
+    """Share of the trajectories labelled free by the perception that collide by the ground
+    truth, (..., T) x (..., T) -> float32 (...) in [0, 1]; 0 where the perception calls none
+    free (it would stop: no obstacle missed)."""
+    a = jnp.asarray(labels_perception, bool)
+    b = jnp.asarray(labels_truth, bool)
+    if a.shape != b.shape:
+        raise ValueError(f"label shapes differ: {a.shape} vs {b.shape}")
+    free = ~a
+    missed = jnp.sum((free & b).astype(jnp.float32), -1)
+    return missed / jnp.maximum(jnp.sum(free.astype(jnp.float32), -1), 1.0)
 
 
 def idepth_error(

@@ -27,7 +27,9 @@ Entry points: :func:`hinge_loss` / :func:`svr_objective` (losses, for joint trai
 :func:`fit_hinge_regressor` (frozen features; :func:`fit_params` is its pure, vmappable core),
 :func:`from_params` (wrap jointly trained params), :func:`predict` / :func:`predict_raw`, and
 :func:`to_state` / :func:`from_state` for storage. The fitted :class:`HingeRegressor` maps the
-raw value to a failure score in [0, 1] (higher = more likely to fail), see :func:`score_map`.
+raw value to a failure score in [0, 1] (higher = more likely to fail), see :func:`score_map`;
+:func:`calibrate` replaces that map by an isotonic fit of a failure event on held-out raw
+values (:func:`isotonic_knots`), so the score reads as that event's probability.
 """
 
 from __future__ import annotations
@@ -44,7 +46,9 @@ from jax.typing import ArrayLike
 
 Params = dict[str, jax.Array]
 
-SCORE_MAPS = ("cdf", "clip")
+SCORE_MAPS = ("cdf", "clip", "calibrated")
+# Weight of the raw values' ranking in the "calibrated" map (the isotonic fit gets 1 - it).
+CALIBRATION_TIE_BREAK = 1e-3
 _HIGHEST = jax.lax.Precision.HIGHEST
 
 
@@ -676,6 +680,78 @@ def fit_hinge_regressor(
     )
 
 
+def isotonic_knots(
+    x: ArrayLike, y: ArrayLike, weights: ArrayLike | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The non-decreasing least-squares fit of ``y`` on ``x`` (pool adjacent violators) as
+    interpolation knots: ``(knots float64 (K,) strictly increasing, levels float64 (K,))``, the
+    thresholds scikit-learn's ``IsotonicRegression`` keeps (``X_thresholds_``,
+    ``y_thresholds_``); ``np.interp(x, knots, levels)`` is its ``predict`` with
+    ``out_of_bounds="clip"``.
+
+    Args:
+      x: float (N,) finite inputs (ties are pooled first, their weighted mean).
+      y: float (N,) finite values (e.g. a 0/1 failure event).
+      weights: optional float (N,) positive weights.
+    """
+    x = np.asarray(x, np.float64).reshape(-1)
+    y = np.asarray(y, np.float64).reshape(-1)
+    w = np.ones_like(x) if weights is None else np.asarray(weights, np.float64).reshape(-1)
+    if x.shape != y.shape or w.shape != x.shape or len(x) == 0:
+        raise ValueError(
+            f"isotonic_knots: x, y, weights must be (N,), N >= 1; got {x.shape}, "
+            f"{y.shape}, {w.shape}"
+        )
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y)) and np.all(w > 0)):
+        raise ValueError("isotonic_knots: x and y must be finite and the weights positive")
+    order = np.lexsort((y, x))
+    x, y, w = x[order], y[order], w[order]
+    ux, start = np.unique(x, return_index=True)
+    ws = np.add.reduceat(w, start)
+    ys = np.add.reduceat(w * y, start) / ws
+    # Pool adjacent violators on the unique inputs: a stack of blocks (value, weight, count).
+    val, wt, cnt = [], [], []
+    for yi, wi in zip(ys, ws, strict=True):
+        val.append(yi)
+        wt.append(wi)
+        cnt.append(1)
+        while len(val) > 1 and val[-2] > val[-1]:
+            v1, w1, c1 = val.pop(), wt.pop(), cnt.pop()
+            val[-1] = (val[-1] * wt[-1] + v1 * w1) / (wt[-1] + w1)
+            wt[-1] += w1
+            cnt[-1] += c1
+    fit = np.repeat(np.asarray(val), cnt)
+    keep = np.ones(len(ux), bool)
+    if len(ux) > 2:  # scikit-learn's: drop the inner points of flat stretches
+        keep[1:-1] = (fit[1:-1] != fit[:-2]) | (fit[1:-1] != fit[2:])
+    return ux[keep], fit[keep]
+
+
+def calibrate(
+    model: HingeRegressor, raw: ArrayLike, event: ArrayLike, weights: ArrayLike | None = None
+) -> HingeRegressor:
+    """``model`` with the ``"calibrated"`` score map: the isotonic fit (:func:`isotonic_knots`)
+    of ``event`` (float (N,) in [0, 1], e.g. 1 where a frame failed) on ``raw`` (float (N,),
+    the model's raw predictions on *held-out* frames), so that a score is the frequency of the
+    event among held-out frames with that raw value, and 0.5 reads "more likely than not"."""
+    e = np.asarray(event, np.float64)
+    if np.any((e < 0) | (e > 1)):
+        raise ValueError("calibrate: event must lie in [0, 1]")
+    knots, levels = isotonic_knots(raw, e, weights)
+    # The map runs in float32: knots that float32 cannot tell apart are merged (their mean
+    # level), so the interpolation never divides by a zero knot spacing.
+    k32 = knots.astype(np.float32)
+    start = np.flatnonzero(np.concatenate([[True], np.diff(k32) > 0]))
+    levels = np.add.reduceat(levels, start) / np.diff(np.append(start, len(k32)))
+    return dataclasses.replace(
+        model,
+        knots=jnp.asarray(k32[start], jnp.float32),
+        levels=jnp.asarray(levels, jnp.float32),
+        tail=jnp.asarray(jnp.nan, jnp.float32),
+        score_map="calibrated",
+    )
+
+
 def _as_model(model: Any) -> HingeRegressor:
     if isinstance(model, HingeRegressor):
         return model
@@ -719,6 +795,12 @@ def score_map(model: HingeRegressor, raw: ArrayLike) -> jax.Array:
       "predicted to fail more than 80 % of the training frames".
     * ``"clip"``: ``clip(raw, 0, 1)``, for targets that are already failure scores in [0, 1]
       (e.g. ``1 - y``): the score keeps the target's meaning but ties beyond 0 and 1.
+    * ``"calibrated"``: piecewise linear through ``knots -> levels`` (:func:`calibrate`: an
+      isotonic fit of a failure event on held-out raw values), flat beyond the end knots:
+      the probability of the event; plus :data:`CALIBRATION_TIE_BREAK` (1e-3) times a
+      strictly increasing sigmoid of the raw value (the isotonic fit's weight is 1 minus
+      that), so that frames on a flat step of the fit keep the raw values' ranking (an
+      isotonic map alone ties them, and a tie group is rejected as a whole by chance).
 
     Args:
       model: the fitted model (its knots, tail and ``score_map``).
@@ -730,6 +812,11 @@ def score_map(model: HingeRegressor, raw: ArrayLike) -> jax.Array:
     r = jnp.asarray(raw, jnp.float32)
     if model.score_map == "clip":
         return jnp.clip(r, 0.0, 1.0)
+    if model.score_map == "calibrated":
+        iso = jnp.interp(r, model.knots, model.levels)
+        span = jnp.maximum(model.knots[-1] - model.knots[0], 1e-6)
+        rank = jax.nn.sigmoid(4.0 * (r - 0.5 * (model.knots[0] + model.knots[-1])) / span)
+        return jnp.clip((1.0 - CALIBRATION_TIE_BREAK) * iso + CALIBRATION_TIE_BREAK * rank, 0, 1)
     knots, levels = model.knots, model.levels
     tau = levels[0]
     mid = jnp.interp(r, knots, levels)

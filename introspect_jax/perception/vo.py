@@ -17,7 +17,9 @@ class VOPerception:
 
     Its inverse depth and variance are the VO's semi-dense map in each frame, unchanged;
     ``last_run`` keeps the VO's whole output of the last :meth:`run` (poses, ``converged``,
-    keyframes), for logs.
+    keyframes, ``lost`` and ``restart``), for logs. Of the sequence's ground truth it reads
+    frame 0's depth (``VOConfig.init``) and pose (the anchor) and, through the declared pose
+    source sensor (``VOConfig.pose_source``), the poses; no other frame's depth.
     """
 
     name = "vo"

@@ -3,8 +3,12 @@
 Everything is in the planner's body frame = the camera frame (x right, y down, z forward,
 metres). A trajectory *collides* when any of its samples comes within ``vehicle_radius +
 margin`` of an obstacle point. Obstacles come from a depth map (the perception's or stereo's)
-reduced to one point per ``block x block`` pixel block: the *nearest* valid depth of the block
-(conservative), unprojected through the block centre. Blocks with no valid depth are *unknown*:
+reduced to one point per ``block x block`` pixel block: the *nearest supported* valid depth of the
+block, unprojected through the block centre. A depth is supported when at least ``min_support``
+of the block's valid pixels (itself included) lie within ``support_rel`` of it, farther side
+(``d <= d' <= d (1 + support_rel)``): one stray near pixel does not make an obstacle, a surface
+seen by a few pixels does (``min_support=1`` is the plain nearest depth). Blocks with no
+supported depth are *unknown*:
 ignored when ``unknown="free"`` (the default: a semi-dense map says nothing about them), or an
 obstacle at ``unknown_depth`` metres when ``unknown="occupied"``. Points beyond ``max_range`` are
 ignored (the library's horizon is 5 m).
@@ -38,6 +42,8 @@ class CollisionConfig(Config):
         "vehicle_radius": "> 0",
         "margin": ">= 0",
         "block": ">= 1",
+        "min_support": ">= 1",
+        "support_rel": ">= 0",
         "max_range": "> 0",
         "unknown_depth": "> 0",
         "w_collision": ">= 0",
@@ -50,6 +56,13 @@ class CollisionConfig(Config):
     vehicle_radius: float = 0.35  # radius of the sphere around the MAV, metres
     margin: float = 0.25  # safety margin added to the radius, metres
     block: int = 8  # depth map reduced to the nearest depth per block x block pixels
+    # A block's obstacle depth is its nearest depth that min_support of its valid pixels (itself
+    # included) confirm within support_rel (relative, farther side); 1 = the plain nearest.
+    # 12 and 0.1: on 8 tuning flights (seeds 901-904, calm and with events, 160x120) the VO's
+    # labels disagree with exact depth's on 0.14 of the paths (plain nearest: 0.67) while exact
+    # depth's own labels change on 0.2 % (docs/planning.md).
+    min_support: int = 12
+    support_rel: float = 0.1
     max_range: float = 8.0  # obstacle points farther than this (z) are ignored, metres
     unknown: str = "free"  # blocks without depth: "free" or "occupied"
     unknown_depth: float = 3.0  # depth of the virtual obstacle of an unknown block, metres
@@ -58,6 +71,13 @@ class CollisionConfig(Config):
     clearance_scale: float = 0.75  # metres
     w_goal: float = 1.0  # cost of ending away from the goal direction
     w_smooth: float = 0.5  # cost of turning
+
+    def __post_init__(self):
+        if self.min_support > self.block * self.block:
+            raise ValueError(
+                f"CollisionConfig.min_support ({self.min_support}) exceeds the pixels of a "
+                f"block ({self.block} x {self.block}): no depth could be supported"
+            )
 
 
 def depth_to_obstacles(
@@ -81,7 +101,18 @@ def depth_to_obstacles(
     h, w = depth.shape[0] // b, depth.shape[1] // b
     d = depth[: h * b, : w * b]
     d = jnp.where(jnp.isfinite(d) & (d > 0), d, jnp.inf)
-    dmin = d.reshape(h, b, w, b).min(axis=(1, 3))
+    d = d.reshape(h, b, w, b)
+    if cfg.min_support <= 1:
+        dmin = d.min(axis=(1, 3))
+    else:  # the nearest depth with min_support valid pixels in [d, d (1 + support_rel)]
+        ds = jnp.sort(d.transpose(0, 2, 1, 3).reshape(h, w, b * b), axis=-1)
+        # Sorted: depth j has min_support pixels in [d_j, d_j (1 + rel)] iff the one
+        # min_support - 1 places after it lies there.
+        k = cfg.min_support - 1
+        ok = (ds[..., k:] <= ds[..., : b * b - k] * (1.0 + cfg.support_rel)) & jnp.isfinite(
+            ds[..., k:]
+        )
+        dmin = jnp.min(jnp.where(ok, ds[..., : b * b - k], jnp.inf), -1)
     known = jnp.isfinite(dmin)
     if cfg.unknown == "occupied":
         z = jnp.where(known, dmin, cfg.unknown_depth)

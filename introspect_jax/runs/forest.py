@@ -30,14 +30,21 @@ Config = DatasetConfig
 
 
 def preset(name: str) -> DatasetConfig:
-    """``smoke`` (3 x 10 frames at 96x72, seconds), ``demo`` (9 x 80 frames at 160x120, a few
-    CPU minutes), ``paper`` (60 x 1000 frames at 320x240, 1/6 held out)."""
+    """``smoke`` (4 x 10 frames at 96x72: 1 training, 2 validation, 1 test sequence, seconds), ``demo`` (12 x 80
+    frames at 160x120: 6 training, 3 validation, 3 test sequences, a few CPU minutes),
+    ``paper`` (60 x 1000 frames at 320x240: 40 / 10 / 10)."""
     check_preset(name)
     if name == "smoke":
-        return DatasetConfig(num_sequences=3, num_frames=10, image_size=(96, 72))
+        return DatasetConfig(
+            num_sequences=4, num_frames=10, image_size=(96, 72), val_fraction=0.5,
+            test_fraction=0.25,
+        )  # fmt: skip
     if name == "demo":
-        return DatasetConfig(num_sequences=9, num_frames=80, image_size=(160, 120))
-    return DatasetConfig(num_sequences=60, num_frames=1000, val_fraction=1 / 6)
+        return DatasetConfig(
+            num_sequences=12, num_frames=80, image_size=(160, 120), val_fraction=0.25,
+            test_fraction=0.25,
+        )  # fmt: skip
+    return DatasetConfig(num_sequences=60, num_frames=1000, val_fraction=1 / 6, test_fraction=1 / 6)
 
 
 def folder(cfg: DatasetConfig, data_root: str | os.PathLike = DATA_ROOT) -> Path:
@@ -63,10 +70,10 @@ def run(cfg: DatasetConfig, workdir: str | os.PathLike, *, progress: bool = True
 
 
 def builtin_sequences(cfg: DatasetConfig, workdir: str | os.PathLike, *, progress: bool = True):
-    """Writes (or reuses) the dataset in ``workdir``; returns its ``(train, val)`` sequences."""
+    """Writes (or reuses) the dataset in ``workdir``; returns its ``(train, val, test)``
+    sequences (test empty when ``cfg.test_fraction`` is 0)."""
     run(cfg, workdir, progress=progress)
     root = Path(workdir)
     entries = sequence_entries(cfg)
-    train = [read_sequence(root / e["name"]) for e in entries if e["split"] == "train"]
-    val = [read_sequence(root / e["name"]) for e in entries if e["split"] == "val"]
-    return train, val
+    split = lambda name: [read_sequence(root / e["name"]) for e in entries if e["split"] == name]
+    return split("train"), split("val"), split("test")

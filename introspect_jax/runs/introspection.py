@@ -3,23 +3,32 @@
 ``run(cfg, workdir, ...)`` (``Config``: :class:`~introspect_jax.introspection.config.IntrospectionConfig`):
 
 1. sequences: the built-in forest dataset (written once under ``data_root``, or reused), or
-   the user's (our format, TUM RGB-D, KITTI, EuRoC), split by contiguous sequences;
+   the user's (our format, TUM RGB-D, KITTI, EuRoC), split by contiguous sequences into
+   training, validation and test;
 2. targets: every perception system run once per sequence and cached
-   (:mod:`introspect_jax.introspection.dataset`); flow into the flow store;
-3. the two-stack network trained with a softmax on the failure classes
-   (:mod:`introspect_jax.introspection.model`), spatial conv1-5 from an ImageNet file when given,
-   the temporal stack from ``pretrain_flow.py``'s output when given (or found in its default run
-   folder); resumable (:func:`introspect_jax.train.loop.train_loop`);
-4. the hinge regressors on fc8: fitted on the frozen training features (``mode="two_stage"``,
-   the paper's order) or trained with the network in one jitted step (``mode="joint"``);
-5. evaluation on the validation sequences: EFR curves of ours, the confidence baseline, oracle
-   and chance for each system, gains, AURC / E-AURC, AUROC; the timing table; the online model
+   (:mod:`introspect_jax.introspection.dataset`; the learned systems fitted on the training
+   sequences); flow into the flow store;
+3. the two-stack network(s) trained with a softmax on the failure classes
+   (:mod:`introspect_jax.introspection.model`; one shared by all systems, or one per system,
+   ``networks``), spatial conv1-5 from an ImageNet file when given, the temporal stack from
+   ``pretrain_flow.py``'s output when given (or found in its default run folder); resumable
+   (:func:`introspect_jax.train.loop.train_loop`);
+4. the hinge regressors on fc8 (``mode="two_stage"``: fitted on frozen features, by default
+   the validation frames', C chosen and the score calibrated there, out of fold; ``"joint"``:
+   trained with the network, calibrated on validation), and the combination with the
+   confidence (:mod:`introspect_jax.introspection.evaluation`);
+5. evaluation on the **test** sequences, used for no choice: per error (task, safety, depth)
+   the normalised EFR gains of ours, the confidence baseline and the combination over the
+   whole range and at the rejection rates, with 95 % intervals by a bootstrap over test
+   sequences, AUROC, the per-mode table; the timing table; the online model(s)
    (``introspector.msgpack`` / ``.json``) for :class:`~introspect_jax.introspection.Introspector`.
 
-Run folder: ``metrics.json``, ``efr.png``, ``tb/``, ``metrics.jsonl``, the checkpoints,
-``introspector.*``, ``data.json`` (the identities of the training and validation sequences:
-the checkpoints resume only on them, and the online example's target chain loads the
-estimators fitted on them), ``cache/`` (targets, fitted estimators, flow store).
+Run folder: ``metrics.json``, ``efr.png`` (with interval bands), ``reliability.png``,
+``predictions.npz`` (the test frames), ``tb/``, ``metrics.jsonl``, the checkpoints,
+``introspector.*`` (``networks/<system>/`` each with its own for ``networks="per_system"``),
+``data.json`` (the identities of the training, validation and test sequences: the checkpoints
+resume only on them, and the online example's target chain loads the estimators fitted on the
+training ones), ``cache/`` (targets, fitted estimators, flow store).
 
 Several processes (:mod:`introspect_jax.parallel`; every process runs the same call, the
 run folder and data on a shared filesystem): process 0 writes the built-in forest, the targets
@@ -81,7 +90,7 @@ def preset(name: str) -> IntrospectionConfig:
             flow_size=(80, 60),
             flow_length=4,
             image_size=67,
-            extract=D.ExtractConfig(method="dis", workers=0),
+            extract=D.ExtractConfig(method="dis", workers=0, fmt="png"),
             depth_cnn=DepthCNNConfig(internal_size=(48, 36), features=(4, 8, 8, 16), steps=10),
             patch_regression=PatchRegressionConfig(internal_size=(48, 36), num_fourier=64),
         )
@@ -97,6 +106,8 @@ def preset(name: str) -> IntrospectionConfig:
             forest=forest.preset("smoke"),
             workers=0,
             eval_batch=8,
+            C_times_frames=(1.5,),  # one candidate: seconds, not a choice worth making
+            bootstrap=20,
         )
     if name == "demo":
         stack = StackConfig(width=0.25, fc_dim=256)
@@ -120,7 +131,9 @@ def preset(name: str) -> IntrospectionConfig:
     steps = 30_000
     return IntrospectionConfig(
         data=D.IntrospectionDataConfig(
-            flow_size=(320, 240), image_size=227, extract=D.ExtractConfig(workers=4, batch_size=16)
+            flow_size=(320, 240),
+            image_size=227,
+            extract=D.ExtractConfig(workers=4, batch_size=16, fmt="png"),
         ),
         model=TwoStackConfig(),
         optim=OptimConfig(learning_rate=0.001, decay_every=10_000, total_steps=steps),
@@ -128,6 +141,7 @@ def preset(name: str) -> IntrospectionConfig:
             total_steps=steps, batch_size=128, log_every=100, eval_every=0, checkpoint_every=2000
         ),
         forest=forest.preset("paper"),
+        networks="per_system",  # the paper: one network per perception system
         C=3e-5,
         workers=8,
         prefetch=4,
@@ -212,6 +226,68 @@ class RandomFrames:
         return item
 
 
+def train_network(
+    cfg: IntrospectionConfig,
+    workdir,
+    train_reader: D.FrameReader,
+    data_identity,
+    temporal,
+    spatial,
+    *,
+    progress: bool,
+):
+    """Trains (or resumes) the two-stack network of ``cfg`` (its ``data.systems``, classes and
+    edges) on ``train_reader`` in ``workdir``; returns ``(params on the host, forward, the
+    step reached)``."""
+    model = TwoStackAlexNet(cfg.model)
+    systems = cfg.data.systems
+    forward = IM.make_forward(
+        model,
+        len(systems),
+        cfg.num_bins,
+        cfg.data.flow_scale,
+        cfg.normalisation,
+        cfg.data.extract.bound,
+        cfg.flow_mean,
+    )
+    loss_fn = IM.make_loss_fn(
+        forward,
+        systems,
+        cfg.bin_edges,
+        joint=cfg.mode == "joint",
+        C=cfg.C,
+        epsilon=cfg.epsilon,
+        hinge_weight=cfg.hinge_weight,
+    )
+    init_fn = make_init_fn(cfg, model, temporal=temporal, spatial=spatial)
+    sampler = RandomFrames(train_reader, cfg.loop.seed, flip=cfg.flip)
+
+    def batches(start: int):  # this process's rows of every global batch
+        return step_batches(
+            sampler,
+            start_step=start,
+            total_steps=cfg.loop.total_steps,
+            global_batch=cfg.loop.batch_size,
+            rows=parallel.batch_rows(cfg.loop.batch_size),
+            workers=cfg.workers,
+            prefetch=cfg.prefetch,
+        )
+
+    state: TrainState = train_loop(
+        workdir=workdir,
+        loop=cfg.loop,
+        init_fn=init_fn,
+        loss_fn=loss_fn,
+        optimizer=make_optimizer(cfg.optim),
+        batches=batches,
+        config=cfg,
+        progress=progress,
+        desc="introspection" + ("" if len(systems) > 1 else f" ({systems[0]})"),
+        data_identity=data_identity,
+    )
+    return jax.device_get(state.params), forward, int(state.step)
+
+
 def features(params, forward, reader: D.FrameReader, cfg: IntrospectionConfig, *, progress=False):
     """fc8 (N, d) and logits (N, systems, bins) of every example of ``reader``, in order."""
     import grain
@@ -237,40 +313,131 @@ def features(params, forward, reader: D.FrameReader, cfg: IntrospectionConfig, *
 # Evaluation and timing.
 
 
-ERRORS = ("task", "depth")
+ERRORS = ("task", "safety", "depth")
+TARGET_OF_ERROR = {"task": "failure", "safety": "safety", "depth": "error"}
 
 
-def evaluate_system(
-    errors: dict[str, np.ndarray], ours, confidence, softmax, cfg: IntrospectionConfig
-) -> tuple[dict, dict]:
-    """Metrics and EFR curves of one system on the validation frames, for each error.
+def _groups(reader: D.FrameReader) -> np.ndarray:
+    """The sequence name of each example of ``reader``."""
+    return np.asarray([reader.sequences[r.sequence].name for r in reader.refs])
+
+
+def evaluate(
+    targets,
+    val_sequences,
+    test_sequences,
+    val,
+    test,
+    groups,
+    cfg: IntrospectionConfig,
+    *,
+    train=None,
+    prefit=None,
+) -> tuple[dict, dict, dict, dict, dict]:
+    """Regressors, calibration and combination chosen on validation; figures on test.
 
     Args:
-      errors: ``{"task": 1 - y (the target the model learns), "depth": mean inverse-depth
-        error vs stereo (the paper's Fig. 5, NaN where undefined: those frames are dropped)}``.
-      ours, confidence, softmax: (N,) failure scores (higher = worse).
+      targets: :func:`~introspect_jax.introspection.dataset.build_targets`' output.
+      val, test: ``{system: {"fc8": (N, d), "softmax": (N,)}}`` of the validation and test
+        frames (the system's network); ``groups``: ``{"val": (N,), "test": (M,)}`` the sequence
+        of each frame; ``train``: ``{system: {"fc8", "failure"}}`` of the training frames
+        (``regressor_fit="train"``); ``prefit``: ``{system: regressor}`` trained jointly with
+        the network (only calibrated).
     Returns:
-      ``(summary, curves)``: per error the :func:`~introspect_jax.introspection.metrics.
-      evaluate_scores` summary (plus frame counts and the mean error) and the EFR curves of
-      ours, the confidence baseline, oracle and chance.
+      ``(summary {system: ...}, curves {error: {system: {score: (fr, err, lo, hi)}}},
+      regressors {system: HingeRegressor}, per-frame test predictions {system: (N, 7)},
+      reliability rows {system: {split: ...}})``.
     """
-    summary, curves = {}, {}
-    for name, errs in errors.items():
-        ok = np.isfinite(errs)
-        e = errs[ok]
-        by = {"introspection": ours[ok], "confidence": confidence[ok], "softmax": softmax[ok]}
-        r = M.evaluate_scores(e, by, num_points=cfg.efr_points)
-        r["frames"] = int(ok.sum())
-        r["frames_without_error"] = int((~ok).sum())
-        r["mean_error"] = float(e.mean()) if len(e) else float("nan")
-        summary[name] = r
-        curves[name] = {
-            "introspection": M.efr_curve(e, by["introspection"], num_points=cfg.efr_points),
-            "confidence": M.efr_curve(e, by["confidence"], num_points=cfg.efr_points),
-            "oracle": M.oracle_curve(e, num_points=cfg.efr_points),
-            "chance": M.chance_curve(e, num_points=cfg.efr_points),
+    from introspect_jax.introspection import evaluation as E
+
+    systems = cfg.data.systems
+    col = lambda seqs, s, key: D.stack_targets(targets, seqs, [s], key)[:, 0]
+    summary, regressors, preds = {}, {}, {}
+    curves: dict[str, dict] = {e: {} for e in ERRORS}
+    rel = {}
+    for s in systems:
+        y_val = col(val_sequences, s, "failure")
+        extra = {} if prefit is None else {"prefit": prefit[s]}
+        if cfg.regressor_fit == "train" and prefit is None:
+            extra = dict(fc8_train=train[s]["fc8"], target_train=train[s]["failure"])
+        reg, raw_val, info = E.fit_calibrated_regressor(
+            val[s]["fc8"], y_val, groups["val"], cfg, **extra
+        )
+        regressors[s] = reg
+        event_val = (y_val > cfg.failure_event).astype(np.float64)
+        conf_val = col(val_sequences, s, "confidence")
+        comb = E.fit_combination(raw_val, conf_val, event_val)
+        raw_test = np.asarray(hinge.predict_raw(reg, jnp.asarray(test[s]["fc8"])), np.float64)
+        ours = np.asarray(hinge.score_map(reg, raw_test), np.float64)
+        conf = col(test_sequences, s, "confidence")
+        scores = {
+            "introspection": ours,
+            "confidence": conf,
+            "combination": E.combination_score(comb, raw_test, conf),
+            "softmax": test[s]["softmax"],
         }
-    return summary, curves
+        errors = {e: col(test_sequences, s, TARGET_OF_ERROR[e]) for e in ERRORS}
+        rep = E.report(errors, scores, groups["test"], cfg)
+        exact = col(test_sequences, s, "failure_exact")
+        event_test = (errors["task"] > cfg.failure_event).astype(np.float64)
+        cal_val = np.asarray(hinge.score_map(reg, raw_val), np.float64)
+        rel[s] = {
+            "validation": E.reliability(cal_val, event_val),
+            "test": E.reliability(ours, event_test),
+        }
+        for e in ERRORS:
+            by = {
+                n: E.bootstrap_curve(errors[e], scores[n], groups["test"], cfg)
+                for n in ("introspection", "confidence", "combination")
+            }
+            ok = np.isfinite(errors[e])
+            if ok.sum() >= 2:
+                by["oracle"] = M.oracle_curve(errors[e][ok], num_points=cfg.efr_points)
+                by["chance"] = M.chance_curve(errors[e][ok], num_points=cfg.efr_points)
+            curves[e][s] = by
+        summary[s] = {
+            **rep,
+            "regressor": info,
+            "alert_rate": float(np.mean(ours > cfg.threshold)),
+            "event_rate_test": float(event_test.mean()),
+            "calibration_error_test": float(
+                np.sum(
+                    np.asarray(rel[s]["test"]["frames"])
+                    * np.abs(
+                        np.asarray(rel[s]["test"]["score"])
+                        - np.asarray(rel[s]["test"]["frequency"])
+                    )
+                )
+                / max(len(ours), 1)
+            ),
+            "modes": failure_modes(test_sequences, {**errors, "task_vs_exact": exact}),
+        }
+        preds[s] = np.stack(
+            [ours, scores["softmax"], conf, scores["combination"], errors["task"],
+             errors["safety"], errors["depth"]], -1,
+        )  # fmt: skip
+    return summary, curves, regressors, preds, rel
+
+
+def failure_modes(sequences, errors: dict[str, np.ndarray]) -> dict[str, dict]:
+    """Per flight segment (``meta["segments"]`` of simulated sequences: cruise and the failure
+    events), the share of the frames and each error's mean there (empty without segments)."""
+    labels = []
+    for q in sequences:
+        seg = (getattr(q, "meta", None) or {}).get("segments")
+        if seg is None or len(seg) != len(q):
+            return {}
+        labels += list(seg)
+    labels = np.asarray(labels)
+    out = {}
+    for m in sorted(set(labels)):
+        sel = labels == m
+        out[m] = {"share": float(sel.mean())}
+        for e, v in errors.items():
+            x = np.asarray(v, np.float64)[sel]
+            x = x[np.isfinite(x)]
+            out[m][f"mean_{e}"] = float(x.mean()) if len(x) else None
+    return out
 
 
 def timing_table(params, forward, cfg: IntrospectionConfig, perception_spf: dict) -> dict:
@@ -319,6 +486,7 @@ def run(
     *,
     train_sequences: Sequence | None = None,
     val_sequences: Sequence | None = None,
+    test_sequences: Sequence | None = None,
     data_dir: str | os.PathLike | None = None,
     imagenet_weights: str = "",
     imagenet_layout: str = "caffe",
@@ -331,7 +499,10 @@ def run(
     Args:
       cfg: the run's config.
       workdir: run folder (see the module docstring).
-      train_sequences, val_sequences: the split (both or neither; None = built-in forest).
+      train_sequences, val_sequences, test_sequences: the split by sequence (all three or
+        none; None = the built-in forest's): the network trains on the training sequences,
+        every choice (C, the calibration, the combination) is made on the validation ones, and
+        the figures are measured on the test ones.
       data_dir: the folder of the built-in forest dataset ``cfg.forest`` (written or reused;
         default :func:`introspect_jax.runs.forest.folder` under ``checkpoints/data``).
       imagenet_weights, imagenet_layout: spatial conv1-5 weights file and its layout.
@@ -343,19 +514,24 @@ def run(
     progress = progress and parallel.is_main_process()
     workdir = ensure_writable_dir(workdir)  # before any work: a folder we can write
     parallel.local_batch_size(cfg.loop.batch_size)  # divisible, before the data stages
-    if (train_sequences is None) != (val_sequences is None):
-        raise ValueError("give both train_sequences and val_sequences, or neither")
+    given = [x is not None for x in (train_sequences, val_sequences, test_sequences)]
+    if any(given) and not all(given):
+        raise ValueError("give train_sequences, val_sequences and test_sequences, or none")
     spatial = None
     if imagenet_weights:  # read (and checked: nothing in it runs) before the data stages
         cfg = cfg.replace(normalisation=imagenet_layout)
         spatial = load_spatial_stack(imagenet_weights, imagenet_layout, cfg.model)
     if train_sequences is None:
         data_dir = forest.folder(cfg.forest) if data_dir is None else data_dir
-        train_sequences, val_sequences = forest.builtin_sequences(
+        train_sequences, val_sequences, test_sequences = forest.builtin_sequences(
             cfg.forest, data_dir, progress=progress
         )
-    if not train_sequences or not val_sequences:
-        raise ValueError("need at least one training and one validation sequence")
+    if not train_sequences or not val_sequences or not test_sequences:
+        raise ValueError(
+            "need at least one training, one validation and one test sequence, got "
+            f"{len(train_sequences)}, {len(val_sequences)}, {len(test_sequences)} (the built-in "
+            "forest: DatasetConfig.test_fraction > 0)"
+        )
     systems = cfg.data.systems
     cfg = cfg.replace(
         model=cfg.model.replace(num_classes=len(systems) * cfg.num_bins),
@@ -363,25 +539,32 @@ def run(
     )
     data_identity = {
         split: {s.name: sequence_identity(s) for s in seqs}
-        for split, seqs in (("train", train_sequences), ("val", val_sequences))
-    }
+        for split, seqs in (
+            ("train", train_sequences), ("val", val_sequences), ("test", test_sequences)
+        )
+    }  # fmt: skip
     if parallel.is_main_process():  # what the run was trained on (read by the online example)
         (workdir / DATA_FILE).write_text(json.dumps(data_identity, indent=1, sort_keys=True))
     cache = workdir / "cache"
-    targets = D.build_targets(train_sequences, val_sequences, cache, cfg.data, progress=progress)
+    held_out = [*val_sequences, *test_sequences]  # estimators are fitted on train only
+    targets = D.build_targets(train_sequences, held_out, cache, cfg.data, progress=progress)
     store = cache / "flow_store"
-    D.extract_flows([*train_sequences, *val_sequences], store, cfg.data, progress=progress)
+    D.extract_flows([*train_sequences, *held_out], store, cfg.data, progress=progress)
     f_train = D.stack_targets(targets, train_sequences, systems)
     train_reader = D.FrameReader(
         train_sequences, store, D.frame_refs(train_sequences), f_train, cfg.data
     )
     f_val = D.stack_targets(targets, val_sequences, systems)
     val_reader = D.FrameReader(val_sequences, store, D.frame_refs(val_sequences), f_val, cfg.data)
+    f_test = D.stack_targets(targets, test_sequences, systems)
+    test_reader = D.FrameReader(
+        test_sequences, store, D.frame_refs(test_sequences), f_test, cfg.data
+    )
     print(
-        f"introspection: {len(train_reader.refs)} train / {len(val_reader.refs)} val frames; "
-        "mean failure "
+        f"introspection: {len(train_reader.refs)} train / {len(val_reader.refs)} val / "
+        f"{len(test_reader.refs)} test frames; mean failure "
         + ", ".join(
-            f"{s} {f_train[:, k].mean():.3f}/{f_val[:, k].mean():.3f}"
+            f"{s} {f_train[:, k].mean():.3f}/{f_val[:, k].mean():.3f}/{f_test[:, k].mean():.3f}"
             for k, s in enumerate(systems)
         ),
         file=sys.stderr,
@@ -400,116 +583,110 @@ def run(
             if temporal_required:
                 raise
             print(f"not using the temporal stack: {e}", file=sys.stderr)
-    model = TwoStackAlexNet(cfg.model)
-    forward = IM.make_forward(
-        model,
-        len(systems),
-        cfg.num_bins,
-        cfg.data.flow_scale,
-        cfg.normalisation,
-        cfg.data.extract.bound,
-    )
-    loss_fn = IM.make_loss_fn(
-        forward,
-        systems,
-        cfg.bin_edges,
-        joint=cfg.mode == "joint",
-        C=cfg.C,
-        epsilon=cfg.epsilon,
-        hinge_weight=cfg.hinge_weight,
-    )
-    init_fn = make_init_fn(cfg, model, temporal=temporal, spatial=spatial)
-    sampler = RandomFrames(train_reader, cfg.loop.seed, flip=cfg.flip)
-
-    def batches(start: int):  # this process's rows of every global batch
-        return step_batches(
-            sampler,
-            start_step=start,
-            total_steps=cfg.loop.total_steps,
-            global_batch=cfg.loop.batch_size,
-            rows=parallel.batch_rows(cfg.loop.batch_size),
-            workers=cfg.workers,
-            prefetch=cfg.prefetch,
+    # One network for every system (the multi-task version), or one per system (the paper's).
+    nets = {"shared": systems} if cfg.networks == "shared" else {s: (s,) for s in systems}
+    val, test, train, prefit, trained = {}, {}, {}, {}, {}
+    for key, subset in nets.items():
+        cols = [systems.index(s) for s in subset]
+        sub = cfg.replace(
+            data=cfg.data.replace(systems=subset),
+            model=cfg.model.replace(num_classes=len(subset) * cfg.num_bins),
+            bin_edges=tuple(cfg.bin_edges[k] for k in cols),
         )
-
-    state: TrainState = train_loop(
-        workdir=workdir,
-        loop=cfg.loop,
-        init_fn=init_fn,
-        loss_fn=loss_fn,
-        optimizer=make_optimizer(cfg.optim),
-        batches=batches,
-        config=cfg,
-        progress=progress,
-        desc="introspection",
-        data_identity=data_identity,
-    )
-    params = jax.device_get(state.params)
-
-    fc8_val, logits_val = features(params, forward, val_reader, cfg, progress=progress)
-    if cfg.mode == "two_stage":
-        fc8_train, _ = features(params, forward, train_reader, cfg, progress=progress)
-        regressors = {
-            s: hinge.fit_hinge_regressor(fc8_train, f_train[:, k], C=cfg.C, epsilon=cfg.epsilon)
-            for k, s in enumerate(systems)
+        folder = workdir if key == "shared" else workdir / "networks" / key
+        readers = {
+            name: D.FrameReader(seqs, store, r.refs, r.failure[:, cols], cfg.data)
+            for name, seqs, r in (
+                ("train", train_sequences, train_reader),
+                ("val", val_sequences, val_reader),
+                ("test", test_sequences, test_reader),
+            )
         }
-    else:
-        regressors = {s: hinge.from_params(params["regressors"][s]) for s in systems}
-    ours = np.asarray(IM.scores(regressors, jnp.asarray(fc8_val), systems))
-    soft = np.asarray(IM.softmax_failure(jnp.asarray(logits_val), cfg.bin_edges))
+        params, forward, step = train_network(
+            sub, folder, readers["train"], data_identity, temporal, spatial, progress=progress
+        )
+        trained[key] = (sub, params, forward, step)
 
+        def split_features(reader, params=params, forward=forward, sub=sub):
+            fc8, logits = features(params, forward, reader, sub, progress=progress)
+            soft = np.asarray(IM.softmax_failure(jnp.asarray(logits), sub.bin_edges))
+            return fc8, soft
+
+        by_split = {"val": split_features(readers["val"]), "test": split_features(readers["test"])}
+        if cfg.mode != "joint" and cfg.regressor_fit == "train":
+            by_split["train"] = split_features(readers["train"])
+        for j, s in enumerate(subset):
+            k = systems.index(s)
+            val[s] = {"fc8": by_split["val"][0], "softmax": by_split["val"][1][:, j]}
+            test[s] = {"fc8": by_split["test"][0], "softmax": by_split["test"][1][:, j]}
+            if "train" in by_split:
+                train[s] = {"fc8": by_split["train"][0], "failure": f_train[:, k]}
+            if cfg.mode == "joint":  # the jointly trained regressors, calibrated on validation
+                prefit[s] = hinge.from_params(params["regressors"][s])
+    groups = {"val": _groups(val_reader), "test": _groups(test_reader)}
+    summary, curves, regressors, preds, reliability_rows = evaluate(
+        targets,
+        val_sequences,
+        test_sequences,
+        val,
+        test,
+        groups,
+        cfg,
+        train=train or None,
+        prefit=prefit or None,
+    )
     results: dict[str, Any] = {
-        "systems": {},
+        "systems": summary,
         "bin_edges": dict(zip(systems, cfg.bin_edges, strict=True)),
     }
-    curves: dict[str, dict] = {e: {} for e in ERRORS}
-    preds = {}
-    for k, s in enumerate(systems):
-        errors = {
-            "task": f_val[:, k],
-            "depth": D.stack_targets(targets, val_sequences, [s], "error")[:, 0],
-        }
-        conf = D.stack_targets(targets, val_sequences, [s], "confidence")[:, 0]
-        summary, c = evaluate_system(errors, ours[:, k], conf, soft[:, k], cfg)
-        for e in ERRORS:
-            curves[e][s] = c[e]
-        summary["alert_rate"] = float(np.mean(ours[:, k] > cfg.threshold))
-        summary["score_failure_corr"] = (
-            float(np.corrcoef(ours[:, k], f_val[:, k])[0, 1]) if np.std(ours[:, k]) > 0 else 0.0
-        )
-        results["systems"][s] = summary
-        preds[s] = np.stack([ours[:, k], soft[:, k], conf, errors["task"], errors["depth"]], -1)
     spf = {
         # The median over sequences: the first run at an image size includes compilation.
         s: float(
             np.median(
-                [
-                    targets[s][q.name]["seconds_per_frame"]
-                    for q in [*train_sequences, *val_sequences]
-                ]
+                [targets[s][q.name]["seconds_per_frame"] for q in [*train_sequences, *held_out]]
             )
         )
         for s in systems
     }
-    results["timing"] = timing_table(params, forward, cfg, spf)
+    first_cfg, first_params, first_forward, _ = next(iter(trained.values()))
+    results["timing"] = timing_table(first_params, first_forward, first_cfg, spf)
+    results["networks"] = list(nets)
     results["train_frames"] = len(train_reader.refs)
     results["val_frames"] = len(val_reader.refs)
-    results["steps"] = int(state.step)
+    results["test_frames"] = len(test_reader.refs)
+    results["sequences"] = {
+        "train": len(train_sequences), "val": len(val_sequences), "test": len(test_sequences)
+    }  # fmt: skip
+    results["steps"] = min(v[3] for v in trained.values())
     results["seconds"] = time.perf_counter() - t0
     if not parallel.is_main_process():  # every process evaluates (same numbers); 0 writes
         return results
     np.savez(
         workdir / "predictions.npz",
-        columns=np.asarray(["score", "softmax", "confidence", "task_error", "depth_error"]),
-        sequences=np.asarray([val_sequences[r.sequence].name for r in val_reader.refs]),
-        frames=np.asarray([r.frame for r in val_reader.refs]),
+        columns=np.asarray(
+            [
+                "score",
+                "softmax",
+                "confidence",
+                "combination",
+                "task_error",
+                "safety_error",
+                "depth_error",
+            ]
+        ),  # fmt: skip
+        sequences=groups["test"],
+        frames=np.asarray([r.frame for r in test_reader.refs]),
         **preds,
     )
 
-    from introspect_jax.introspection.plots import plot_efr
+    from introspect_jax.introspection.plots import plot_efr, plot_reliability
 
     plot_efr(workdir / "efr.png", curves)
-    save_introspector(workdir, params["net"], regressors, cfg)
+    plot_reliability(workdir / "reliability.png", reliability_rows)
+    results["reliability"] = reliability_rows
+    for key, (sub, params, _, _) in trained.items():  # the online model(s)
+        folder = workdir if key == "shared" else workdir / "networks" / key
+        save_introspector(folder, params["net"], {q: regressors[q] for q in sub.data.systems}, sub)
     with open(workdir / "metrics.json", "w", encoding="utf-8") as f:
         json.dump(_jsonable(results), f, indent=2, sort_keys=True)
     return results
@@ -528,23 +705,26 @@ def _jsonable(x):
 
 
 def summary_table(results: dict) -> str:
-    """The one-screen summary printed by ``train_introspection.py``: per system, the normalised
-    EFR gains (0 = chance, 1 = oracle) of ours and of the confidence baseline on the task error
-    and on the depth error, the AUROC of ours on the task error, alerts and costs."""
+    """The one-screen summary printed by ``train_introspection.py``: per system and error (on
+    the test sequences), the normalised EFR gain (0 = chance, 1 = oracle) of ours, of the
+    confidence baseline and of their combination, each with its 95 % bootstrap interval over
+    test sequences; then alerts, calibration and costs."""
     lines = [
-        f"{'':18s} {'task error (1 - y)':^23s} {'depth error (1/m)':^23s}",
-        f"{'system':18s} {'gain ours':>11s} {'gain conf':>11s} {'gain ours':>11s} "
-        f"{'gain conf':>11s} {'AUROC':>7s} {'alerts':>7s} {'ms/frame':>9s}",
+        f"test: {results['test_frames']} frames of {results['sequences']['test']} sequences; "
+        "normalised EFR gain [95 % interval over sequences]",
+        f"{'system':17s} {'error':7s} {'ours':>21s} {'confidence':>21s} {'combination':>21s}",
     ]
     for s, r in results["systems"].items():
-        t, d = r["task"]["scores"], r["depth"]["scores"]
+        for e in ERRORS:
+            sc = r[e]["scores"]
+            cells = [_interval(sc.get(n, {}).get("full")) for n in ERRORS_SCORES]
+            lines.append(f"{s:17s} {e:7s} " + " ".join(f"{c:>21s}" for c in cells))
+    for s, r in results["systems"].items():
         lines.append(
-            f"{s:18s} {_f(t['introspection']['normalised_gain']):>11s} "
-            f"{_f(t['confidence']['normalised_gain']):>11s} "
-            f"{_f(d['introspection']['normalised_gain']):>11s} "
-            f"{_f(d['confidence']['normalised_gain']):>11s} "
-            f"{_f(t['introspection']['auroc']):>7s} {r['alert_rate']:7.2f} "
-            f"{results['timing']['perception_s'][s] * 1e3:9.1f}"
+            f"{s}: alerts {r['alert_rate']:.2f} (failure events {r['event_rate_test']:.2f}), "
+            f"calibration error {r['calibration_error_test']:.3f}, C x frames "
+            f"{r['regressor']['C_times_frames']}, "
+            f"{results['timing']['perception_s'][s] * 1e3:.1f} ms/frame"
         )
     t = results["timing"]
     lines.append(
@@ -552,6 +732,18 @@ def summary_table(results: dict) -> str:
         f"{t['introspection_flow_s'] * 1e3:.1f} ms = {t['introspection_total_s'] * 1e3:.1f} ms"
     )
     return "\n".join(lines)
+
+
+ERRORS_SCORES = ("introspection", "confidence", "combination")
+
+
+def _interval(r) -> str:
+    if not r or r.get("value") is None:
+        return "n/a"
+    lo, hi = r.get("low"), r.get("high")
+    if lo is None or hi is None:
+        return f"{r['value']:.2f}"
+    return f"{r['value']:.2f} [{lo:.2f}, {hi:.2f}]"
 
 
 def _f(x) -> str:

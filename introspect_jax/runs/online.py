@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.data.formats import open_sequence
-from introspect_jax.data.sequence import sequence_identity
+from introspect_jax.data.sequence import FirstFrames, sequence_identity
 from introspect_jax.geometry.depth import safe_inverse
 from introspect_jax.introspection import dataset as D
 from introspect_jax.introspection.online import Introspector, describe
@@ -49,7 +49,7 @@ class OnlineConfig(Config):
     system: str = ""
     # Alert threshold (None = the run's, the paper's 0.5).
     threshold: float | None = None
-    # Score at most this many frames (0 = all).
+    # Score at most this many frames (0 = all); with targets, the chain runs on those too.
     max_frames: int = 0
     # Also run every system of the run on the sequence (the VO, and the learned systems as
     # fitted on the run's training data) and compute their targets against the sequence's
@@ -112,7 +112,8 @@ def run(
     if cfg.targets:
         data_file = run_dir / DATA_FILE  # the run's training sequences
         train = json.loads(data_file.read_text())["train"] if data_file.is_file() else None
-        chain = D.sequence_targets_with_run(seq, run_dir / "cache", intro.config.data, train=train)
+        head = FirstFrames(seq, n)  # the frames scored (max_frames), as the chain's input
+        chain = D.sequence_targets_with_run(head, run_dir / "cache", intro.config.data, train=train)
         target = chain[intro.system][0]["failure"][:n]
         record = {
             s: {k: [float(x) for x in t[k][:n]] for k in ("failure", "error", "confidence")}

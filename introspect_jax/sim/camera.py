@@ -15,8 +15,13 @@ introspection model was trained on, with the same per-frame state:
 * images are quantised to 8 bits, as the dataset's PNGs are.
 
 The right view (at ``+baseline`` along the camera's x axis, same gain) is only rendered when the
-stereo depth is needed: when the VO is (re-)initialised. Stereo depth is
-:func:`~introspect_jax.data.stereo.sgbm_depth` on the 8-bit pair, as the dataset's labels.
+stereo depth is needed: when the VO starts (the flight's first frame, a pilot reset). Stereo depth is
+:func:`~introspect_jax.data.stereo.sgbm_depth` on the 8-bit pair widened to the left as the
+dataset's labels are (:func:`~introspect_jax.world.simulate.iter_simulation`): the right view's
+D = :func:`~introspect_jax.data.stereo.num_disparities` columns left of its frame and the left
+view's :data:`~introspect_jax.data.stereo.LEFT_CONTEXT_PX` are rendered with
+:func:`~introspect_jax.world.render.extension_intrinsics`, given the camera effects by
+:func:`~introspect_jax.world.simulate.extension_camera` (``pad_left=D``), so no column is blind.
 
 Conventions: world z up (metres), ``T_w_c`` camera to world, camera x right, y down, z forward;
 images float32 (H, W, 3) in [0, 1]; depth float32 (H, W) metres, 0 for sky.
@@ -31,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from introspect_jax.data.stereo import StereoConfig, sgbm_depth
+from introspect_jax.data.stereo import LEFT_CONTEXT_PX, StereoConfig, num_disparities, sgbm_depth
 from introspect_jax.image import rgb_to_grey
 from introspect_jax.world.effects import (
     EffectsConfig,
@@ -45,12 +50,13 @@ from introspect_jax.world.effects import (
 from introspect_jax.world.forest import Forest, ForestConfig
 from introspect_jax.world.render import (
     RenderConfig,
+    extension_intrinsics,
     intrinsics,
     make_scene,
     stereo_poses,
     view_renderer,
 )
-from introspect_jax.world.simulate import check_image_size
+from introspect_jax.world.simulate import check_image_size, extension_camera
 
 
 class Frame(NamedTuple):
@@ -167,7 +173,12 @@ class FlightCamera:
             gains, self._gain = _exposure_next(self.effects)(bright, self._gain)
         gain = gains[0]
         u8 = self._display(rad, dep, gain, omega_c, vel_c, 2 * int(index))
-        self._last = {"index": int(index), "gain": gain, "radiance": rad}
+        self._last = {
+            "index": int(index),
+            "gain": gain,
+            "radiance": rad,
+            "depth": dep,
+        }
         rgb = u8.astype(np.float32) / 255.0
         over, under = exposure_flags(rgb[None])
         return Frame(
@@ -183,32 +194,86 @@ class FlightCamera:
             underexposed=float(under[0]),
         )
 
-    def right_view(self, frame: Frame) -> np.ndarray:
-        """The right camera's uint8 (H, W, 3) image of ``frame`` (same gain, its own noise)."""
+    def _check_last(self, frame: Frame, name: str) -> None:
         if self._last is None or self._last["index"] != frame.index:
             raise ValueError(
-                f"FlightCamera.right_view: frame {frame.index} is not the last captured frame"
+                f"FlightCamera.{name}: frame {frame.index} is not the last captured frame"
             )
+
+    def _right(self, frame: Frame):
+        """The right view of ``frame``: (radiance, depth, vel_c, uint8 (H, W, 3) image)."""
         b = self.render_cfg.baseline_m
-        T_r = stereo_poses(frame.T_w_c, b)
-        rad, dep = self._view(T_r)
+        rad, dep = self._view(stereo_poses(frame.T_w_c, b))
         vel_r = frame.vel_c + np.cross(frame.omega_c, np.array([b, 0.0, 0.0]))
-        return self._display(
-            rad, dep, self._last["gain"], frame.omega_c, vel_r, 2 * frame.index + 1
+        u8 = self._display(rad, dep, self._last["gain"], frame.omega_c, vel_r, 2 * frame.index + 1)
+        return rad, dep, vel_r, u8
+
+    def right_view(self, frame: Frame) -> np.ndarray:
+        """The right camera's uint8 (H, W, 3) image of ``frame`` (same gain, its own noise)."""
+        self._check_last(frame, "right_view")
+        return self._right(frame)[3]
+
+    def _extension(self, T_w_c, rad, dep, omega_c, vel_c, key_index: int, cols: int):
+        """uint8 (H, cols, 3): the ``cols`` columns left of a view's frame (radiance ``rad``,
+        depth ``dep``, both (1, H, W[, 3])) as the camera takes them (the dataset's chain,
+        :func:`~introspect_jax.world.simulate.iter_simulation`): clean when
+        ``StereoConfig.use_clean_images``, else through
+        :func:`~introspect_jax.world.simulate.extension_camera` with the view's gain, motion,
+        blur samples and noise key."""
+        w, h = self.image_size
+        K_ext = jnp.asarray(extension_intrinsics(self.K, cols), jnp.float32)
+        ext = view_renderer(h, cols, self.render_cfg)(
+            self._scene, jnp.asarray(np.asarray(T_w_c)[None], jnp.float32), K_ext
         )
+        if self.stereo_cfg.use_clean_images:
+            img = to_display(ext["radiance"][0] * self.effects.fixed_gain, self.effects.gamma)
+        else:
+            # Blur trails cross the seam up to D / 2 px, as in the dataset.
+            margin = min(w, max(1, num_disparities(self.stereo_cfg, w) // 2))
+            n = blur_samples_for(omega_c, vel_c, self.K, self.effects)
+            img = extension_camera(self.effects, margin)(
+                ext["radiance"],
+                ext["depth"],
+                rad,
+                dep,
+                K_ext,
+                jnp.reshape(self._last["gain"], (1,)),
+                jnp.asarray(omega_c, jnp.float32)[None],
+                jnp.asarray(vel_c, jnp.float32)[None],
+                jax.random.fold_in(self._key, key_index)[None],
+                jnp.int32(n),
+            )[0]
+        return np.asarray(jnp.round(img * 255.0)).astype(np.uint8)
 
     def stereo_depth(self, frame: Frame) -> np.ndarray:
         """SGBM depth float32 (H, W) metres (0 invalid) of ``frame`` and its right view (of the
-        clean pair instead when ``StereoConfig.use_clean_images``, as the dataset writer)."""
+        clean pair instead when ``StereoConfig.use_clean_images``, as the dataset writer), both
+        widened to the left so that every column has its full disparity range (module doc)."""
+        self._check_last(frame, "stereo_depth")
         b = self.render_cfg.baseline_m
+        w = self.image_size[0]
+        d_px = num_disparities(self.stereo_cfg, w)
+        rad_r, dep_r, vel_r, right = self._right(frame)
+        rad_l, dep_l = self._last["radiance"], self._last["depth"]
         if self.stereo_cfg.use_clean_images:
-            self.right_view(frame)  # checks the frame
-            rad_r, _ = self._view(stereo_poses(frame.T_w_c, b))
             clean = lambda r: np.asarray(
                 jnp.round(to_display(r[0] * self.effects.fixed_gain, self.effects.gamma) * 255.0)
             ).astype(np.uint8)
-            left, right = clean(self._last["radiance"]), clean(rad_r)
+            left, right = clean(rad_l), clean(rad_r)
         else:
             left = np.round(frame.rgb * 255.0).astype(np.uint8)
-            right = self.right_view(frame)
-        return sgbm_depth(left, right, float(self.K[0, 0]), b, self.stereo_cfg)
+        i2 = 2 * frame.index
+        ext_l = self._extension(
+            frame.T_w_c, rad_l, dep_l, frame.omega_c, frame.vel_c, i2, min(LEFT_CONTEXT_PX, d_px)
+        )
+        ext_r = self._extension(
+            stereo_poses(frame.T_w_c, b), rad_r, dep_r, frame.omega_c, vel_r, i2 + 1, d_px
+        )
+        return sgbm_depth(
+            np.concatenate([ext_l, left], axis=1),
+            np.concatenate([ext_r, right], axis=1),
+            float(self.K[0, 0]),
+            b,
+            self.stereo_cfg,
+            pad_left=d_px,
+        )

@@ -142,7 +142,8 @@ class ClosedLoopConfig(Config):
     render: RenderConfig = RenderConfig()
     effects: EffectsConfig = EffectsConfig()
     stereo: StereoConfig = StereoConfig()
-    # The direct VO (the introspection run's: re-initialised from stereo when tracking is lost).
+    # The direct VO (the introspection run's: stereo only at a start; when tracking is lost it
+    # recovers by its own means, with the declared pose source).
     vo: VOConfig = VOConfig(progress=False)
     # Alert threshold on the introspector's score; None: the introspector's (the paper's 0.5).
     threshold: float | None = None

@@ -6,13 +6,26 @@ The per-frame work (alignment, keyframe decision, stereo update or propagation, 
 current frame) is one pure function :func:`vo_step`, jitted once; :class:`VOTracker` calls it
 frame by frame and keeps the keyframe's world pose in float64 on the host, and
 :func:`run_vo` is a loop over the tracker (with a tqdm bar).
+
+Ground truth: only the *start* (the first frame, or a new start after a pilot's intervention
+in a flight) may use a depth that is not the VO's own (``VOConfig.init="stereo"``: the first
+frame's stereo depth fixes the metric scale, as the paper's initialisation does) and the true
+pose (it anchors the trajectory). After the start the VO sees its grey frames and, when
+``VOConfig.pose_source.enabled``, the readings of the pose source sensor
+(:mod:`introspect_jax.data.pose_source`, a modelled downward camera + IMU with drift and
+noise), of which it uses relative motions only. When tracking is lost it recovers by its own
+means (``VOConfig.recovery``): the pose comes from the pose source's relative motion (or the
+constant-velocity prediction), and after ``recovery_frames`` lost frames in a row it starts a
+new keyframe at the current frame whose map it rebuilds by its own epipolar stereo, with those
+poses, until tracking converges on it again (or on the keyframe before the loss: it
+relocalises). Frames in between get whatever map the VO has (empty or poor: a failure, logged
+in ``VOResult.lost``).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
-from typing import ClassVar, NamedTuple
+from typing import ClassVar, Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -20,6 +33,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from introspect_jax.configs import Config
+from introspect_jax.data.pose_source import PoseSourceConfig, pose_source
 from introspect_jax.data.sequence import Sequence
 from introspect_jax.vo import mapping as mp
 from introspect_jax.vo.tracking import AlignConfig, AlignResult, align
@@ -31,25 +45,49 @@ _HI = jax.lax.Precision.HIGHEST
 class VOConfig(Config):
     """Settings of :func:`run_vo`."""
 
-    RANGES: ClassVar[dict[str, str]] = {"kf_distance": "> 0", "kf_min_overlap": "[0, 1]"}
+    RANGES: ClassVar[dict[str, str]] = {
+        "kf_distance": "> 0",
+        "kf_min_overlap": "[0, 1]",
+        "recovery_frames": ">= 1",
+    }
 
     align: AlignConfig = AlignConfig()
     mapping: mp.MappingConfig = mp.MappingConfig()
-    # How the first keyframe's depth is initialised: "stereo" (sequence.stereo_depth(0), fixes
-    # the metric scale as in the paper), "exact" (sequence.depth(0)) or "random" (LSD-SLAM's
-    # monocular start; scale arbitrary).
+    # How a start's keyframe depth is initialised (the first frame, or a flight's new start
+    # after an intervention; the only depth the VO gets that is not its own): "stereo"
+    # (sequence.stereo_depth(0), fixes the metric scale as in the paper), "exact"
+    # (sequence.depth(0)) or "random" (LSD-SLAM's monocular start; scale arbitrary).
     init: str = "stereo"
     # New keyframe when the scale-free distance |t| * mean inverse depth exceeds kf_distance or
     # the overlap (fraction of keyframe pixels landing in the current frame) drops below
     # kf_min_overlap.
     kf_distance: float = 0.15
     kf_min_overlap: float = 0.7
-    # When tracking is lost (not converged), keep the constant-velocity prediction instead of
-    # the aligned pose and skip the map update.
+    # When tracking is lost (not converged), take the recovery's pose (the pose source's
+    # relative motion, else the constant-velocity prediction) instead of the aligned one; the
+    # keyframe map is not updated (but while rebuilding after a restart).
     use_prediction_when_lost: bool = True
-    # When tracking is lost, restart the map at the current frame from its stereo depth (the
-    # prediction gives the pose); LSD-SLAM relocalises instead. Off: the map stays lost.
-    reinit_on_loss: bool = True
+    # What the VO does when tracking is lost, by its own means only (no depth after a start):
+    # "restart": after recovery_frames lost frames in a row, a new keyframe at the current
+    #   frame (pose from the recovery), its map carried over from the old one (restart_map
+    #   "propagate", with the recovery's pose and the photometric check) or empty ("empty"),
+    #   then rebuilt by the depth filter's epipolar stereo with the recovery's poses until
+    #   tracking converges on it; while still lost, again every recovery_frames frames. A
+    #   restart needs a frame with texture (gradient pixels on at least align.min_good_area
+    #   of the image, what tracking needs to pass its test): none on a saturated frame.
+    # "none": keep the old keyframe map until tracking converges against it again.
+    recovery: Literal["none", "restart"] = "restart"
+    recovery_frames: int = 5
+    restart_map: Literal["propagate", "empty"] = "propagate"
+    # After a restart, each lost frame is also tracked against the last keyframe before the
+    # loss (from the recovery's pose); if that converges the VO goes back to that keyframe
+    # (LSD-SLAM relocalises against its keyframes; here that one). Costs a second alignment
+    # on lost frames only.
+    relocalise: bool = True
+    # The pose source sensor (a modelled downward camera + IMU, as on the paper's MAV): its
+    # relative motion is the pose while tracking is lost and the baseline of the rebuild
+    # (metric scale kept). Disabled: the constant-velocity prediction stands in for it.
+    pose_source: PoseSourceConfig = PoseSourceConfig()
     # Anchor the trajectory at the sequence's first ground-truth pose (else the identity).
     anchor_first_pose: bool = True
     seed: int = 0  # for "random" initialisation
@@ -71,9 +109,13 @@ class VOResult(NamedTuple):
       idepth_var: float32 (N, H, W) its variance, 1/m^2 (0 where unknown).
       good_ratio, good_area, usage, cost: float32 (N,) tracking quality (see AlignResult);
         frame 0 gets 1, 1, 1, 0.
-      converged: bool (N,) tracking-lost test passed.
-      keyframe: bool (N,) the frame became a keyframe (frame 0 is one).
-      reinit: bool (N,) the map was restarted from stereo depth after a tracking loss.
+      converged: bool (N,) tracking-lost test passed (frame 0: True).
+      keyframe: bool (N,) the frame became a keyframe (frame 0 and every restart are).
+      lost: bool (N,) the frame is in a recovery period: its tracking failed, its pose is the
+        recovery's (pose source or constant velocity) and its map whatever the VO had then
+        (the old keyframe's, a restart's, or one being rebuilt). ``~converged`` but frame 0.
+      restart: bool (N,) a recovery restart: a new keyframe at this lost frame, its map
+        carried over or empty (``VOConfig.restart_map``), never from depth.
     """
 
     T_w_c: np.ndarray
@@ -85,7 +127,8 @@ class VOResult(NamedTuple):
     cost: np.ndarray
     converged: np.ndarray
     keyframe: np.ndarray
-    reinit: np.ndarray
+    lost: np.ndarray
+    restart: np.ndarray
 
 
 class StepOut(NamedTuple):
@@ -97,15 +140,27 @@ class StepOut(NamedTuple):
     idepth_var: jax.Array
 
 
-def vo_step(dmap: mp.DepthMap, image: jax.Array, T_init: jax.Array, K: jax.Array, cfg: VOConfig):
+def vo_step(
+    dmap: mp.DepthMap,
+    image: jax.Array,
+    T_init: jax.Array,
+    K: jax.Array,
+    cfg: VOConfig,
+    T_lost: jax.Array | None = None,
+    map_when_lost: jax.Array | bool = False,
+):
     """One frame: track against the keyframe map, then update or replace the map.
 
     Args:
       dmap: the current keyframe's :class:`DepthMap`.
       image: float32 (H, W) grey frame.
-      T_init: float32 (4, 4) predicted ``T_cur_kf``.
+      T_init: float32 (4, 4) predicted ``T_cur_kf`` (where the alignment starts).
       K: float32 (3, 3).
       cfg: :class:`VOConfig` (static).
+      T_lost: float32 (4, 4) ``T_cur_kf`` to take when tracking is lost (with
+        ``use_prediction_when_lost``); None: ``T_init``.
+      map_when_lost: bool (): refine the map with the frame even when tracking is lost, at
+        the lost pose (the rebuild after a recovery restart).
 
     Returns:
       :class:`StepOut`.
@@ -116,7 +171,7 @@ def vo_step(dmap: mp.DepthMap, image: jax.Array, T_init: jax.Array, K: jax.Array
     ok = res.converged
     T = res.T_cur_ref
     if cfg.use_prediction_when_lost:
-        T = jnp.where(ok, T, T_init)
+        T = jnp.where(ok, T, T_init if T_lost is None else T_lost)
     mean_idepth = jnp.sum(dmap.idepth) / jnp.maximum(jnp.sum(dmap.valid), 1)
     dist = jnp.linalg.norm(T[:3, 3]) * mean_idepth
     want_kf = ok & ((dist > cfg.kf_distance) | (res.usage < cfg.kf_min_overlap))
@@ -126,7 +181,8 @@ def vo_step(dmap: mp.DepthMap, image: jax.Array, T_init: jax.Array, K: jax.Array
 
     def refine(_):
         upd = mp.observe(dmap, image, T, K, cfg.mapping)
-        return jax.tree.map(lambda a, b: jnp.where(ok, a, b), upd, dmap)
+        use = ok | jnp.asarray(map_when_lost, bool)
+        return jax.tree.map(lambda a, b: jnp.where(use, a, b), upd, dmap)
 
     new_map = jax.lax.cond(want_kf, new_kf, refine, None)
     # Depth in the current frame: the new map itself, else the keyframe map projected.
@@ -169,8 +225,9 @@ class TrackedFrame(NamedTuple):
       good_ratio, good_area, usage, cost: tracking quality (see AlignResult); a start reports
         1, 1, 1, 0.
       converged: tracking-lost test passed (True at a start).
-      keyframe: the frame became a keyframe (a start is one).
-      reinit: the map was restarted from depth after a tracking loss.
+      keyframe: the frame became a keyframe (a start and a restart are).
+      lost: tracking failed: the pose is the recovery's (see :class:`VOResult`).
+      restart: a recovery restart (a new keyframe here, its map carried over or empty).
     """
 
     T_w_c: np.ndarray
@@ -182,14 +239,34 @@ class TrackedFrame(NamedTuple):
     cost: float
     converged: bool
     keyframe: bool
-    reinit: bool
+    lost: bool
+    restart: bool
+
+
+def _empty_map(image: np.ndarray) -> mp.DepthMap:
+    """A keyframe map at ``image`` (H, W) with no estimate (a restart's, to be rebuilt)."""
+    z = jnp.zeros(image.shape, jnp.float32)
+    return mp.DepthMap(jnp.asarray(image, jnp.float32), z, z, jnp.zeros(image.shape, bool), z)
+
+
+_propagate_jit = jax.jit(mp.propagate, static_argnames=("config",))
+
+
+@jax.jit
+def _texture_jit(image: jax.Array, min_grad: float) -> jax.Array:
+    """Fraction of the (H, W) image's pixels that could carry an estimate (float32 ())."""
+    return jnp.mean(mp.gradient_mask(image, min_grad))
 
 
 class VOTracker:
     """The direct VO frame by frame: one jitted :func:`vo_step` per frame plus the host-side
-    bookkeeping (keyframe pose in float64, constant-velocity prediction, re-initialisation
-    when tracking is lost). :func:`run_vo` is a loop over it; a closed loop
+    bookkeeping (keyframe pose in float64, constant-velocity prediction, the recovery from a
+    tracking loss). :func:`run_vo` is a loop over it; a closed loop
     (:mod:`introspect_jax.sim.perception`) calls it as frames arrive.
+
+    Only :meth:`start` takes a depth (its ``config.init``) and a pose (the anchor); after it,
+    :meth:`track` gets the grey frame and, optionally, the pose source's reading: the system
+    under test sees no ground truth after its start (module docstring).
 
     Args:
       K: float (3, 3) intrinsics.
@@ -205,14 +282,28 @@ class VOTracker:
             raise ValueError(f"{name}: K must be a finite (3, 3) matrix, got {K!r}")
         self._K = jnp.asarray(K, jnp.float32)
         self._dmap: mp.DepthMap | None = None
+        self._odom_prev: np.ndarray | None = None
+        self._lost_run = 0  # lost frames in a row since the last converged frame or restart
+        self._rebuilding = False  # the map is a restart's, not yet tracked against
+        self._before_loss: tuple | None = None  # (map, T_w_kf) to relocalise against
 
     @property
     def depth_map(self) -> mp.DepthMap | None:
         """The current keyframe's :class:`~introspect_jax.vo.mapping.DepthMap`."""
         return self._dmap
 
-    def start(self, image, *, depth=None, T_w_c=None, key=None) -> TrackedFrame:
-        """A new keyframe at ``image``: the first frame, or a restart.
+    def _reading(self, odom) -> np.ndarray | None:
+        """A pose source reading as float64 (4, 4), or None (none given, or not finite)."""
+        if odom is None:
+            return None
+        P = np.asarray(odom, np.float64)
+        if P.shape != (4, 4):
+            raise ValueError(f"{self.name}: a pose source reading is (4, 4), got {P.shape}")
+        return P if np.all(np.isfinite(P)) else None
+
+    def start(self, image, *, depth=None, T_w_c=None, key=None, odom=None) -> TrackedFrame:
+        """A start: a new keyframe at ``image`` (the first frame, or a flight's new start after
+        an intervention). The only call that takes a depth and a pose.
 
         Args:
           image: float32 (H, W) grey frame.
@@ -220,6 +311,7 @@ class VOTracker:
             ``config.init == "random"``.
           T_w_c: float (4, 4) pose anchoring the trajectory; None: the identity.
           key: PRNG key of the ``"random"`` initialisation; None: ``PRNGKey(config.seed)``.
+          odom: float64 (4, 4) the pose source's reading at this frame, or None.
         """
         cfg = self.config
         image = np.asarray(image, np.float32)
@@ -238,20 +330,25 @@ class VOTracker:
         self._T_w_kf = T.copy()
         self._T_w_prev = T.copy()
         self._V = np.eye(4)  # constant-velocity motion T_c(i)_c(i-1)
+        self._odom_prev = self._reading(odom)
+        self._lost_run, self._rebuilding, self._before_loss = 0, False, None
         return TrackedFrame(
             T.copy(),
             np.asarray(self._dmap.idepth),
             np.asarray(self._dmap.var),
-            1.0, 1.0, 1.0, 0.0, True, True, False,
+            1.0, 1.0, 1.0, 0.0, True, True, False, False,
         )  # fmt: skip
 
-    def track(self, image, depth_fn: Callable[[], np.ndarray | None] | None = None) -> TrackedFrame:
-        """Tracks ``image`` against the keyframe map, then refines or replaces the map.
+    def track(self, image, *, odom=None) -> TrackedFrame:
+        """Tracks ``image`` against the keyframe map, then refines or replaces the map; when
+        tracking is lost, recovers by the VO's own means (``config.recovery``; no depth).
 
         Args:
           image: float32 (H, W) grey frame, the keyframe's shape.
-          depth_fn: ``() -> depth (H, W) or None``, called only when tracking is lost and
-            ``config.reinit_on_loss`` (the map restarts from it; None: it stays lost).
+          odom: float64 (4, 4) the pose source's reading at this frame (a camera pose in the
+            sensor's own, drifting world; only its motion since the previous frame's reading
+            is used: the pose while tracking is lost), or None (then, and after a frame
+            without one, the constant-velocity prediction stands in).
         """
         if self._dmap is None:
             raise RuntimeError(f"{self.name}: VOTracker.track before start")
@@ -263,30 +360,79 @@ class VOTracker:
                 f"expected {tuple(self._dmap.image.shape)}"
             )
         T_prev_kf = _se3_inv(self._T_w_prev) @ self._T_w_kf
-        T_init = (self._V @ T_prev_kf).astype(np.float32)
-        out = _vo_step_jit(self._dmap, jnp.asarray(img), jnp.asarray(T_init), self._K, cfg)
+        T_init = self._V @ T_prev_kf
+        P = self._reading(odom)
+        T_lost = T_init
+        if P is not None and self._odom_prev is not None:
+            T_lost = _orthonormal(_se3_inv(P) @ self._odom_prev) @ T_prev_kf
+        self._odom_prev = P
+
+        def step(dmap, T_a, T_b, rebuild):
+            return _vo_step_jit(
+                dmap,
+                jnp.asarray(img),
+                jnp.asarray(T_a, jnp.float32),
+                self._K,
+                cfg,
+                jnp.asarray(T_b, jnp.float32),
+                jnp.asarray(rebuild),
+            )
+
+        out = step(self._dmap, T_init, T_lost, self._rebuilding)
+        T_w_kf = self._T_w_kf
+        if not bool(out.track.converged) and self._before_loss is not None:
+            # Relocalisation: the frame against the last keyframe before the loss, from the
+            # recovery's pose; if that converges, the VO goes back to it.
+            map_b, T_w_b = self._before_loss
+            T_w_guess = T_w_kf @ _se3_inv(_orthonormal(np.asarray(out.T_cur_kf, np.float64)))
+            T_b = _orthonormal(_se3_inv(T_w_guess) @ T_w_b)
+            alt = step(map_b, T_b, T_b, False)
+            if bool(alt.track.converged):
+                out, T_w_kf = alt, T_w_b
         T_cur_kf = _orthonormal(np.asarray(out.T_cur_kf, np.float64))
-        T_w_cur = self._T_w_kf @ _se3_inv(T_cur_kf)
+        T_w_cur = T_w_kf @ _se3_inv(T_cur_kf)
         self._V = _orthonormal(_se3_inv(T_w_cur) @ self._T_w_prev)
         self._T_w_prev = T_w_cur
         keyframe = bool(out.is_keyframe)
-        if keyframe:
-            self._T_w_kf = T_w_cur
+        self._T_w_kf = T_w_cur if keyframe else T_w_kf
         self._dmap = out.dmap
         idepth, var = np.asarray(out.idepth), np.asarray(out.idepth_var)
-        converged, reinit = bool(out.track.converged), False
-        if not converged and cfg.reinit_on_loss and cfg.init != "random" and depth_fn is not None:
-            depth = depth_fn()
-            if depth is not None:
-                self._dmap = mp.init_from_depth(img, depth, cfg.mapping)
+        converged, restart = bool(out.track.converged), False
+        if converged:
+            self._lost_run, self._rebuilding, self._before_loss = 0, False, None
+        else:
+            self._lost_run += 1
+            if (
+                cfg.recovery == "restart"
+                and self._lost_run >= cfg.recovery_frames
+                and float(_texture_jit(jnp.asarray(img), cfg.mapping.min_grad))
+                >= cfg.align.min_good_area
+            ):
+                # A new keyframe here, at the recovery's pose. Its map: the old one carried
+                # over (with that pose and the photometric check), or none (restart_map
+                # "empty"); a map being rebuilt since an earlier restart is always carried.
+                # The depth filter rebuilds it from the next frames (vo_step, map_when_lost).
+                if cfg.relocalise and not self._rebuilding:
+                    self._before_loss = (self._dmap, self._T_w_kf)
+                if cfg.restart_map == "propagate" or self._rebuilding:
+                    self._dmap = _propagate_jit(
+                        self._dmap,
+                        jnp.asarray(img),
+                        jnp.asarray(T_cur_kf, jnp.float32),
+                        self._K,
+                        config=cfg.mapping,
+                    )
+                else:
+                    self._dmap = _empty_map(img)
                 self._T_w_kf = T_w_cur
+                self._lost_run, self._rebuilding = 0, True
                 idepth, var = np.asarray(self._dmap.idepth), np.asarray(self._dmap.var)
-                reinit = keyframe = True
+                restart = keyframe = True
         tr = out.track
         return TrackedFrame(
             T_w_cur, idepth, var,
             float(tr.good_ratio), float(tr.good_area), float(tr.usage), float(tr.cost),
-            converged, keyframe, reinit,
+            converged, keyframe, not converged, restart,
         )  # fmt: skip
 
 
@@ -294,9 +440,12 @@ def run_vo(sequence: Sequence, *, config: VOConfig | None = None) -> VOResult:
     """Runs the direct VO over a sequence (a loop over :class:`VOTracker`).
 
     Args:
-      sequence: any :class:`introspect_jax.data.sequence.Sequence`; its grey frames, ``K`` and
-        (for ``init="stereo"``/``"exact"``) the first frame's depth are used; the first
-        ground-truth pose anchors the trajectory when ``anchor_first_pose``.
+      sequence: any :class:`introspect_jax.data.sequence.Sequence`. Used: its grey frames and
+        ``K``; frame 0's depth (``stereo_depth(0)`` for ``init="stereo"``, ``depth(0)`` for
+        ``"exact"``; no other frame's depth is ever read); ``poses[0]`` anchors the trajectory
+        (``anchor_first_pose``); with ``config.pose_source.enabled`` the poses feed the pose
+        source sensor (:func:`introspect_jax.data.pose_source.pose_source`, drift and noise),
+        whose readings are all the VO gets of them after the start.
       config: :class:`VOConfig`.
 
     Returns:
@@ -308,19 +457,25 @@ def run_vo(sequence: Sequence, *, config: VOConfig | None = None) -> VOResult:
     if n == 0:
         raise ValueError(f"{name}: has no frames")
     tracker = VOTracker(sequence.K, cfg, name=name)
-
-    def depth_of(i):
-        return sequence.stereo_depth(i) if cfg.init == "stereo" else sequence.depth(i)
-
     T0 = None
     if cfg.anchor_first_pose:
         P0 = np.asarray(sequence.poses[0], np.float64)
         if P0.shape == (4, 4) and np.all(np.isfinite(P0)):
             T0 = P0
-    depth0 = None if cfg.init == "random" else depth_of(0)
+    odom = None
+    if cfg.pose_source.enabled:  # the sensor is the only way the poses reach the VO
+        odom = pose_source(sequence.poses, cfg.pose_source)
+        if odom.shape != (n, 4, 4):
+            raise ValueError(f"{name}: {n} frames but poses of shape {odom.shape}")
+    depth0 = None
+    if cfg.init == "stereo":
+        depth0 = sequence.stereo_depth(0)
+    elif cfg.init == "exact":
+        depth0 = sequence.depth(0)
     if cfg.init != "random" and depth0 is None:
         raise ValueError(f"{name}: VOConfig.init={cfg.init!r} needs frame 0's depth")
-    frames = [tracker.start(sequence.grey(0), depth=depth0, T_w_c=T0)]
+    reading = (lambda i: None) if odom is None else (lambda i: odom[i])
+    frames = [tracker.start(sequence.grey(0), depth=depth0, T_w_c=T0, odom=reading(0))]
     it = range(1, n)
     if cfg.progress:
         it = tqdm(it, desc=f"vo {getattr(sequence, 'name', '')}", leave=False)
@@ -330,7 +485,7 @@ def run_vo(sequence: Sequence, *, config: VOConfig | None = None) -> VOResult:
             raise ValueError(
                 f"{name}: frame {i} has shape {img.shape}, expected {frames[0].idepth.shape}"
             )
-        frames.append(tracker.track(img, depth_fn=lambda i=i: depth_of(i)))
+        frames.append(tracker.track(img, odom=reading(i)))
     col = lambda k, dt: np.asarray([getattr(f, k) for f in frames], dt)
     return VOResult(
         col("T_w_c", np.float64),
@@ -342,7 +497,8 @@ def run_vo(sequence: Sequence, *, config: VOConfig | None = None) -> VOResult:
         col("cost", np.float32),
         col("converged", bool),
         col("keyframe", bool),
-        col("reinit", bool),
+        col("lost", bool),
+        col("restart", bool),
     )
 
 

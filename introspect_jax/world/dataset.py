@@ -4,12 +4,13 @@ Layout::
 
     <out>/
       dataset.json              the resolved settings and the list of sequences with their split
-      train.txt, val.txt        sequence folder names, one a line
+      train.txt, val.txt, test.txt   sequence folder names, one a line
       seq_0000_summer/ ...      one folder per sequence (introspect_jax.data.formats layout)
 
 Sequence ``i`` uses preset ``presets[i % len(presets)]`` and seed ``seed * 100003 + i``; the first
-``N - n_val`` sequences are the training split and the last ``n_val`` the validation split (the
-paper splits by contiguous sequences, never by frames). A finished sequence (``meta.json``
+``N - n_val - n_test`` sequences are the training split, the next ``n_val`` the validation split
+(every choice of a run is made on it) and the last ``n_test`` the test split (reported once,
+never used for a choice): contiguous sequences, never frames, as the paper splits. A finished sequence (``meta.json``
 present) whose recorded settings (``meta.json``'s ``dataset_settings``: seed, preset, frame count,
 image size, camera effects, stereo, flight and render settings) equal the current ones is
 skipped, so a killed run resumes; one written with other settings is reported in one line and
@@ -46,6 +47,7 @@ class DatasetConfig(Config):
         "num_frames": ">= 2",
         "image_size": ">= 16",
         "val_fraction": "[0, 1)",
+        "test_fraction": "[0, 1)",
         "seed": ">= 0",
         "batch": ">= 1",
     }
@@ -58,8 +60,12 @@ class DatasetConfig(Config):
     image_size: tuple[int, int] = (320, 240)
     # Forest presets, cycled over the sequences.
     presets: tuple[str, ...] = ("summer", "winter", "high_density", "low_density")
-    # Fraction of sequences (the last ones) held out for validation; at least one if N > 1.
+    # Fraction of sequences held out for validation (before the test ones); at least one if
+    # N > 1.
     val_fraction: float = 1.0 / 3.0
+    # Fraction of sequences (the last ones) held out for testing; at least one if > 0 and
+    # N > 2 (0: no test split).
+    test_fraction: float = 0.0
     # Base seed.
     seed: int = 0
     # Compute SGBM stereo depth.
@@ -79,17 +85,24 @@ class DatasetConfig(Config):
             raise ValueError("DatasetConfig.val_fraction must be in [0, 1)")
 
 
-def split_sizes(n: int, val_fraction: float) -> tuple[int, int]:
-    """(train, val) counts of a contiguous split of n sequences."""
-    n_val = (
-        0 if n < 2 or val_fraction <= 0 else max(1, min(n - 1, math.ceil(n * val_fraction - 1e-9)))
-    )
+def split_sizes(n: int, val_fraction: float, test_fraction: float = 0.0):
+    """(train, val) counts of a contiguous split of n sequences; with ``test_fraction`` > 0,
+    (train, val, test). Each held-out part has at least one sequence when there is room
+    (one training sequence always stays)."""
+
+    def part(frac, room):
+        return 0 if room < 1 or frac <= 0 else max(1, min(room, math.ceil(n * frac - 1e-9)))
+
+    n_test = part(test_fraction, n - 2)
+    n_val = part(val_fraction, n - n_test - 1)
+    if test_fraction > 0:
+        return n - n_val - n_test, n_val, n_test
     return n - n_val, n_val
 
 
 def sequence_entries(cfg: DatasetConfig) -> list[dict]:
     """Name, preset, seed and split of each sequence."""
-    n_train, _ = split_sizes(cfg.num_sequences, cfg.val_fraction)
+    n_train, n_val, *_ = split_sizes(cfg.num_sequences, cfg.val_fraction, cfg.test_fraction)
     out = []
     for i in range(cfg.num_sequences):
         preset = cfg.presets[i % len(cfg.presets)]
@@ -98,7 +111,7 @@ def sequence_entries(cfg: DatasetConfig) -> list[dict]:
                 "name": f"seq_{i:04d}_{preset}",
                 "preset": preset,
                 "seed": cfg.seed * 100003 + i,
-                "split": "train" if i < n_train else "val",
+                "split": "train" if i < n_train else "val" if i < n_train + n_val else "test",
             }
         )
     return out
@@ -206,7 +219,7 @@ def write_dataset(
     bar.close()
     info = {"config": cfg.to_dict(), "sequences": entries, "skipped": skipped}
     (out / "dataset.json").write_text(json.dumps(info, indent=2))
-    for split in ("train", "val"):
+    for split in ("train", "val", "test"):
         names = [e["name"] for e in entries if e["split"] == split]
         (out / f"{split}.txt").write_text("".join(f"{n}\n" for n in names))
     return info

@@ -10,6 +10,14 @@ fall-off) -> exposure gain (from the lagging
 auto-exposure, :func:`auto_exposure_gains`) -> motion blur over the shutter time
 (:func:`motion_blur`) -> sensor noise (:func:`sensor_noise`) -> clip + gamma. With every effect
 off it is exactly ``to_display(fixed_gain * radiance)``, the clean render.
+
+Images wider than the camera's (the simulator's stereo extension,
+:func:`introspect_jax.world.simulate.extension_camera`): the same lens over a wider sensor. The
+two effects that depend on the whole frame take the camera's values instead of the image's own:
+the glare veil (``veil=``, :func:`glare_veil` of the camera's radiance) and the vignetting's
+normalisation (``corner2=``, :func:`vignetting_corner2` of the camera's size and K), so the extra
+columns continue the camera image's fall-off and veil. Gain, motion blur (by K) and noise are
+per pixel anyway.
 """
 
 from __future__ import annotations
@@ -115,31 +123,57 @@ def to_display(signal: jax.Array, gamma: float = 2.2) -> jax.Array:
     return jnp.clip(signal, 0.0, 1.0) ** (1.0 / gamma)
 
 
-def lens_glare(radiance: jax.Array, strength: float, threshold: float) -> jax.Array:
+def glare_veil(radiance: jax.Array, strength: float, threshold: float) -> jax.Array:
+    """The veil float32 (3,) :func:`lens_glare` adds to an image (H, W, 3):
+    ``strength * mean(max(radiance - threshold, 0))`` per channel."""
+    return strength * jnp.mean(jnp.maximum(radiance - threshold, 0.0), axis=(0, 1))
+
+
+def lens_glare(radiance: jax.Array, strength: float, threshold: float, *, veil=None) -> jax.Array:
     """Adds a uniform veil ``strength * mean(max(radiance - threshold, 0))`` (per channel) to an
     image (H, W, 3): the light of sources brighter than ``threshold`` (the sun disk) that the
-    lens scatters over the whole frame. Zero when no such source is in view."""
-    excess = jnp.mean(jnp.maximum(radiance - threshold, 0.0), axis=(0, 1))
-    return radiance + strength * excess[None, None, :]
+    lens scatters over the whole frame. Zero when no such source is in view.
+
+    ``veil``: (3,) the veil to add instead of the image's own (the camera's, for an image wider
+    than the camera's; see the module doc)."""
+    if veil is None:
+        veil = glare_veil(radiance, strength, threshold)
+    return radiance + jnp.asarray(veil, radiance.dtype)[None, None, :]
 
 
-def vignetting_map(height: int, width: int, K: jax.Array, strength: float) -> jax.Array:
+def vignetting_corner2(height: int, width: int, K: jax.Array) -> jax.Array:
+    """Squared distance float32 (pixels^2) from the principal point to the farthest corner of an
+    (H, W) image: where :func:`vignetting_map` has rho = 1."""
+    K = jnp.asarray(K, jnp.float32)
+    cx, cy = K[0, 2], K[1, 2]
+    return jnp.maximum(cx, width - 1 - cx) ** 2 + jnp.maximum(cy, height - 1 - cy) ** 2
+
+
+def vignetting_map(
+    height: int, width: int, K: jax.Array, strength: float, *, corner2=None
+) -> jax.Array:
     """Fall-off factor float32 (H, W): ``1 - strength * rho^2``, rho = distance from the
-    principal point over the distance to the farthest image corner (1 at that corner)."""
+    principal point over the distance to the farthest image corner (1 at that corner).
+
+    ``corner2``: that squared distance (pixels^2) of the camera's image, for an image wider than
+    the camera's (:func:`vignetting_corner2`); None: this image's own. The factor is clipped at 0
+    (rho can pass 1 in such an image)."""
     K = jnp.asarray(K, jnp.float32)
     v, u = jnp.meshgrid(
         jnp.arange(height, dtype=jnp.float32), jnp.arange(width, dtype=jnp.float32), indexing="ij"
     )
     cx, cy = K[0, 2], K[1, 2]
-    corner2 = jnp.maximum(cx, width - 1 - cx) ** 2 + jnp.maximum(cy, height - 1 - cy) ** 2
+    own = corner2 is None
+    corner2 = vignetting_corner2(height, width, K) if own else jnp.asarray(corner2, jnp.float32)
     rho2 = ((u - cx) ** 2 + (v - cy) ** 2) / corner2
-    return 1.0 - strength * rho2
+    fall = 1.0 - strength * rho2
+    return fall if own else jnp.maximum(fall, 0.0)
 
 
-def vignette(radiance: jax.Array, K: jax.Array, strength: float) -> jax.Array:
-    """Applies :func:`vignetting_map` to an image (H, W, 3)."""
+def vignette(radiance: jax.Array, K: jax.Array, strength: float, *, corner2=None) -> jax.Array:
+    """Applies :func:`vignetting_map` (``corner2`` as there) to an image (H, W, 3)."""
     h, w = radiance.shape[0], radiance.shape[1]
-    return radiance * vignetting_map(h, w, K, strength)[..., None]
+    return radiance * vignetting_map(h, w, K, strength, corner2=corner2)[..., None]
 
 
 def meter(radiance: jax.Array, cap: float) -> jax.Array:
@@ -283,7 +317,20 @@ def sensor_noise(signal: jax.Array, key: jax.Array, read_noise: float, shot_nois
     return signal + std * jax.random.normal(key, signal.shape, signal.dtype)
 
 
-def camera_image(radiance, depth, K, gain, omega_c, vel_c, key, cfg: EffectsConfig, samples=None):
+def camera_image(
+    radiance,
+    depth,
+    K,
+    gain,
+    omega_c,
+    vel_c,
+    key,
+    cfg: EffectsConfig,
+    samples=None,
+    *,
+    veil=None,
+    corner2=None,
+):
     """The camera's display image float32 (H, W, 3) in [0, 1] of one frame (see module doc).
 
     Args:
@@ -295,13 +342,16 @@ def camera_image(radiance, depth, K, gain, omega_c, vel_c, key, cfg: EffectsConf
       key: PRNG key of this frame's noise.
       cfg: :class:`EffectsConfig` (static).
       samples: blur samples (int or traced int32); None = ``cfg.blur_samples``.
+      veil, corner2: for an image wider than the camera's, the camera's glare veil (3,)
+        (:func:`glare_veil`) and vignetting normaliser (:func:`vignetting_corner2`); None: the
+        image's own (the camera's image itself).
     """
     x = (
-        lens_glare(radiance, cfg.glare_strength, cfg.glare_threshold)
+        lens_glare(radiance, cfg.glare_strength, cfg.glare_threshold, veil=veil)
         if cfg.lens_glare
         else radiance
     )
-    x = vignette(x, K, cfg.vignetting_strength) if cfg.vignetting else x
+    x = vignette(x, K, cfg.vignetting_strength, corner2=corner2) if cfg.vignetting else x
     x = x * gain
     if cfg.motion_blur:
         n = cfg.blur_samples if samples is None else jnp.minimum(samples, cfg.blur_samples)

@@ -365,3 +365,44 @@ def clear_around_path(forest: Forest, points: np.ndarray, clearance, *, bushes: 
             b_keep &= ~((q**2).sum(-1) < 1.0).any(0)
     out = forest.select_trees(t_keep).select_bushes(b_keep)
     return out, int((~t_keep).sum()), int((~b_keep).sum())
+
+
+def add_trees(
+    forest: Forest,
+    trunks,
+    *,
+    height: float = 10.0,
+    crown_base: float = 6.0,
+    crown_radius: float = 2.0,
+    crown_aspect: float = 1.2,
+) -> Forest:
+    """The forest with vertical trees appended (the flights' close-pass trunks).
+
+    Args:
+      forest: the forest.
+      trunks: float (K, 3) rows ``(x, y, radius)``, metres: trunk foot and trunk radius.
+      height: trunk length, metres. crown_base, crown_radius, crown_aspect: the crown, a
+        round ellipsoid (horizontal radius ``crown_radius``, vertical ``crown_aspect`` times
+        that) whose lowest point is ``crown_base`` above the ground.
+
+    Returns:
+      A :class:`Forest` with K more trees (neutral tint), last.
+    """
+    t = np.asarray(trunks, np.float64).reshape(-1, 3)
+    k = t.shape[0]
+    if k == 0:
+        return forest
+    f32 = lambda a: np.ascontiguousarray(a, np.float32)
+    semi = np.array([crown_radius, crown_radius, crown_radius * crown_aspect])
+    base = np.concatenate([t[:, :2], np.zeros((k, 1))], -1)
+    crown = base + np.array([0.0, 0.0, crown_base + semi[2]])
+    cat = lambda a, b: f32(np.concatenate([a, b], 0))
+    return forest._replace(
+        trunk_base=cat(forest.trunk_base, base),
+        trunk_axis=cat(forest.trunk_axis, np.tile([0.0, 0.0, 1.0], (k, 1))),
+        trunk_radius=cat(forest.trunk_radius, t[:, 2]),
+        trunk_height=cat(forest.trunk_height, np.full(k, height)),
+        crown_center=cat(forest.crown_center, crown),
+        crown_axes=cat(forest.crown_axes, np.tile(semi, (k, 1))),
+        tree_tint=cat(forest.tree_tint, np.ones((k, 3))),
+    )

@@ -10,7 +10,8 @@ cast by the strip's ``max_shadow_trees`` nearest trees whose shadow crosses it.
 
 This module is the renderer: :class:`RenderConfig`, :func:`intrinsics`, the device-side
 :class:`Scene` (:func:`make_scene`), the per-strip candidate selection, :func:`render_view` /
-:func:`view_renderer` / :func:`render_poses` and the stereo rig (:func:`stereo_poses`). Below it,
+:func:`view_renderer` / :func:`render_poses` and the stereo rig (:func:`stereo_poses`,
+:func:`extension_intrinsics` for the columns stereo matching needs left of the frame). Below it,
 imported one way: :mod:`introspect_jax.world.shading` (surface classes, palette, texturing and
 lighting of the nearest hit), :mod:`introspect_jax.world.intersect` (ray-primitive intersection,
 nearest hits, shadow transmittance) and :mod:`introspect_jax.world.noise` (value noise).
@@ -61,6 +62,7 @@ __all__ = [
     "Palette",
     "RenderConfig",
     "Scene",
+    "extension_intrinsics",
     "intrinsics",
     "make_scene",
     "palette",
@@ -333,6 +335,24 @@ def stereo_poses(T_w_c: np.ndarray, baseline: float) -> np.ndarray:
     T_c_cr = np.eye(4)
     T_c_cr[0, 3] = baseline
     return np.asarray(T_w_c, np.float64) @ T_c_cr
+
+
+def extension_intrinsics(K: np.ndarray, pad: int) -> np.ndarray:
+    """``K`` float64 (3, 3) of the camera's image widened by ``pad`` columns on its left (same
+    lens, a wider sensor): the principal point moves ``pad`` pixels right, so column ``pad + u``
+    of the widened image is the camera's column ``u`` and its columns ``0 .. pad - 1`` see the
+    scene just left of the frame. Rendering only those ``pad`` columns with it (width ``pad``)
+    gives the extension alone (the stereo rig's matching extension,
+    :func:`introspect_jax.world.simulate.iter_simulation`).
+
+    Args:
+      K: (3, 3) the camera's intrinsics, pixels. pad: columns added on the left (>= 0).
+    """
+    if int(pad) < 0:
+        raise ValueError(f"extension_intrinsics: pad must be >= 0, got {pad}")
+    K = np.array(K, np.float64)
+    K[0, 2] += int(pad)
+    return K
 
 
 def render_poses(

@@ -5,7 +5,7 @@
 - ``world_summer.png`` / ``world_winter.png``: camera frames (all effects on) of a summer and a
   winter flight, left and right camera side by side;
 - ``world_depth.png``: the summer frame, its exact depth and its SGBM stereo depth (same colour
-  scale, black = invalid);
+  scale, black = invalid; the simulator's widened pair, so no blind band on the left);
 - ``world_overexposed.png``: the lagging auto-exposure: a camera adapted to a dark close-up of a
   shaded trunk turns to the sunlit forest; the first frames after the turn are over-exposed,
   then the gain recovers.

@@ -3,11 +3,23 @@
 :func:`simulate_sequence` is the entry point other parts of the project use (VO and flow tests,
 the dataset writer). :func:`iter_simulation` streams the same frames chunk by chunk (the dataset
 writer uses it so that long sequences never sit in memory whole).
+
+Stereo ground truth without a blind band: SGBM leaves the leftmost D columns (D the disparity
+range, :func:`~introspect_jax.data.stereo.num_disparities` of the camera width) unmatched. The
+simulator also renders the right camera's D columns just left of its frame, and the left
+camera's :data:`~introspect_jax.data.stereo.LEFT_CONTEXT_PX` (the only ones SGBM reads there):
+narrow renders with :func:`~introspect_jax.world.render.extension_intrinsics`, with the camera
+effects a wider sensor behind the same lens would give them (:func:`extension_camera`). SGBM
+matches [extension | camera frame] of both views (``sgbm_depth(..., pad_left=D)``), cropped
+back to W columns. The stored frames (``rgb``, ``right``, the exact depths, surfaces) are
+bit-identical to those without stereo: the extensions are only seen by the matcher. Real data
+(EuRoC, TUM, KITTI) cannot be re-rendered and keeps its band.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Iterator
 from typing import Any
 
@@ -16,26 +28,37 @@ import jax.numpy as jnp
 import numpy as np
 
 from introspect_jax.data.sequence import InMemorySequence
-from introspect_jax.data.stereo import StereoConfig, sgbm_depth
+from introspect_jax.data.stereo import (
+    LEFT_CONTEXT_PX,
+    StereoConfig,
+    num_disparities,
+    sgbm_depth,
+)
 from introspect_jax.world.effects import (
     EffectsConfig,
     auto_exposure_gains,
     batched_camera,
     batched_meter,
     blur_samples_for,
+    camera_image,
     exposure_flags,
+    glare_veil,
     to_display,
+    vignetting_corner2,
 )
 from introspect_jax.world.flight import Flight, FlightConfig, generate_flight
 from introspect_jax.world.forest import (
     Forest,
     ForestConfig,
+    add_trees,
     clear_around_path,
     generate_forest,
+    point_segment_distance,
     resolve_forest_config,
 )
 from introspect_jax.world.render import (
     RenderConfig,
+    extension_intrinsics,
     intrinsics,
     make_scene,
     stereo_poses,
@@ -148,6 +171,7 @@ def plan_sequence(
     reach = flcfg.speed_mps * num_frames / flcfg.fps
     world = generate_forest(fcfg, r_forest, half_size=reach + 45.0)
     fl = generate_flight(world, flcfg, int(num_frames), r_flight)
+    world = add_trees(world, fl.close_trunks if fl.close_trunks is not None else ())
     world, rt, rb = clear_around_path(world, fl.T_w_c[:, :3, 3], fl.clear_radius)
     return Plan(
         seed=int(seed),
@@ -164,6 +188,48 @@ def plan_sequence(
     )
 
 
+@functools.lru_cache(maxsize=16)
+def extension_camera(cfg: EffectsConfig, margin: int):
+    """Camera images of the P columns left of a camera's frame (the stereo extension), as the
+    camera would take them with a wider sensor behind the same lens; jitted, vmapped.
+
+    ``f(ext_radiance (B, H, P, 3), ext_depth (B, H, P), radiance (B, H, W, 3), depth (B, H, W),
+    K_ext (3, 3), gain (B,), omega_c (B, 3), vel_c (B, 3), keys (B,), samples) -> (B, H, P, 3)``
+    display float32 in [0, 1]. ``ext_*`` is the render of the P extension columns with
+    ``K_ext = extension_intrinsics(K, P)``, ``radiance`` / ``depth`` the camera's own render.
+
+    The chain is :func:`~introspect_jax.world.effects.camera_image` on the extension followed by
+    the camera's first ``margin`` columns (so blur trails cross the seam), with the camera's
+    glare veil and vignetting normalisation (the lens's fall-off continues past the frame's
+    edge), the camera's gain, motion and blur samples, and a noise draw of its own (``keys`` are
+    the camera images' keys; the extension uses each folded with 1). Trails longer than
+    ``margin`` pixels into the frame are clamped there.
+    """
+    margin = int(margin)
+
+    def one(ext_rad, ext_dep, rad, dep, K_ext, gain, omega_c, vel_c, key, samples):
+        h, w = rad.shape[0], rad.shape[1]
+        K_cam = K_ext.at[0, 2].add(-ext_rad.shape[1])
+        veil = glare_veil(rad, cfg.glare_strength, cfg.glare_threshold) if cfg.lens_glare else None
+        key = jax.random.fold_in(key, 1)  # not the camera image's noise
+        out = camera_image(
+            jnp.concatenate([ext_rad, rad[:, :margin]], 1),
+            jnp.concatenate([ext_dep, dep[:, :margin]], 1),
+            K_ext,
+            gain,
+            omega_c,
+            vel_c,
+            key,
+            cfg,
+            samples,
+            veil=veil,
+            corner2=vignetting_corner2(h, w, K_cam),
+        )
+        return out[:, : ext_rad.shape[1]]
+
+    return jax.jit(jax.vmap(one, in_axes=(0, 0, 0, 0, None, 0, 0, 0, 0, None)))
+
+
 def iter_simulation(plan: Plan, *, batch: int = 8) -> Iterator[dict[str, np.ndarray]]:
     """Renders ``plan`` in chunks of ``batch`` frames; yields one dict per chunk.
 
@@ -171,19 +237,40 @@ def iter_simulation(plan: Plan, *, batch: int = 8) -> Iterator[dict[str, np.ndar
     ``depth`` float32 (b, H, W) exact left depth, ``right_depth`` exact right depth,
     ``stereo_depth`` float32 (b, H, W) (zeros when stereo is off), ``surface`` uint8 (b, H, W),
     ``gain``, ``brightness``, ``over``, ``under`` float32 (b,).
+
+    ``stereo_depth`` is SGBM on ``rgb`` and ``right`` widened by the right camera's extension
+    (module doc), so every column has its full disparity range; the other keys do not depend on
+    whether stereo is on.
     """
     w, h = plan.image_size
-    rcfg, ecfg = plan.render_cfg, plan.effects
+    rcfg, ecfg, scfg = plan.render_cfg, plan.effects, plan.stereo_cfg
     render_fn = view_renderer(h, w, rcfg)
     camera_fn = batched_camera(ecfg)
     meter_fn = batched_meter(ecfg)
     scene = make_scene(plan.forest, plan.forest_cfg, rcfg)
     K = jnp.asarray(plan.K, jnp.float32)
+    if scfg is not None:
+        # Columns rendered left of each view's frame for SGBM only: the right view's full
+        # disparity range, the left view's few columns the matcher reads there.
+        ext_cols = (min(LEFT_CONTEXT_PX, num_disparities(scfg, w)), num_disparities(scfg, w))
+        ext_fns = {
+            c: (
+                view_renderer(h, c, rcfg),
+                jnp.asarray(extension_intrinsics(plan.K, c), jnp.float32),
+            )
+            for c in set(ext_cols)
+        }
+        # Blur trails cross the seam up to D / 2 = W / 10 px (16 at 160 px: 6.5 rad/s of yaw).
+        ext_camera_fn = extension_camera(ecfg, min(w, max(1, ext_cols[1] // 2)))
+        clean = lambda r: to_display(r * ecfg.fixed_gain, ecfg.gamma)
+    to_u8 = lambda x: np.asarray(jnp.round(x * 255.0)).astype(np.uint8)
     T_l = plan.flight.T_w_c
     T_r = stereo_poses(T_l, rcfg.baseline_m)
     omega, vel = plan.flight.omega_c, plan.flight.vel_c
     vel_r = vel + np.cross(omega, np.array([rcfg.baseline_m, 0.0, 0.0]))
     n = T_l.shape[0]
+    scale = plan.flight.radiance_scale
+    scale = np.ones(n) if scale is None else np.asarray(scale, np.float64)
     key = jax.random.fold_in(jax.random.key(0), plan.seed)
     gain_carry = None
     for start in range(0, n, batch):
@@ -192,6 +279,9 @@ def iter_simulation(plan: Plan, *, batch: int = 8) -> Iterator[dict[str, np.ndar
         poses = np.concatenate([T_l[pad], T_r[pad]], 0)
         out = render_fn(scene, jnp.asarray(poses, jnp.float32), K)
         rad, dep = out["radiance"], out["depth"]
+        # Exposure events: the scene radiance times the flight's per-frame factor.
+        lit = np.concatenate([scale[pad], scale[pad]]).astype(np.float32)
+        rad = rad * jnp.asarray(lit)[:, None, None, None]
         bright = np.asarray(meter_fn(rad[:batch], K))[: len(idx)]
         gains, gain_carry = auto_exposure_gains(
             jnp.asarray(np.concatenate([bright, np.full(batch - len(idx), bright[-1])])),
@@ -209,20 +299,40 @@ def iter_simulation(plan: Plan, *, batch: int = 8) -> Iterator[dict[str, np.ndar
         v2 = jnp.asarray(np.concatenate([vel[pad], vel_r[pad]]), jnp.float32)
         nblur = blur_samples_for(omega[idx], vel[idx], plan.K, ecfg)
         disp = camera_fn(rad, dep, K, g2, w2, v2, keys, jnp.int32(nblur))
-        u8 = np.asarray(jnp.round(disp * 255.0)).astype(np.uint8)
+        u8 = to_u8(disp)
         m = len(idx)
         left, right = u8[:m], u8[batch : batch + m]
-        if plan.stereo_cfg is not None:
-            if plan.stereo_cfg.use_clean_images:
-                clean = np.asarray(jnp.round(to_display(rad * ecfg.fixed_gain, ecfg.gamma) * 255.0))
-                clean = clean.astype(np.uint8)
-                pairs = zip(clean[:m], clean[batch : batch + m], strict=True)
-            else:
-                pairs = zip(left, right, strict=True)
+        if scfg is not None:
+            widened = []
+            for view, cols in enumerate(ext_cols):  # 0 left, 1 right: (m, H, cols + W, 3) uint8
+                fn, K_ext = ext_fns[cols]
+                sl = slice(view * batch, (view + 1) * batch)
+                ext = fn(scene, jnp.asarray((T_l, T_r)[view][pad], jnp.float32), K_ext)
+                ext = dict(
+                    ext, radiance=ext["radiance"] * jnp.asarray(lit[sl])[:, None, None, None]
+                )
+                if scfg.use_clean_images:
+                    ext_img, cam = to_u8(clean(ext["radiance"])[:m]), to_u8(clean(rad[sl])[:m])
+                else:
+                    ext_img = ext_camera_fn(
+                        ext["radiance"],
+                        ext["depth"],
+                        rad[sl],
+                        dep[sl],
+                        K_ext,
+                        gains,
+                        w2[sl],
+                        v2[sl],
+                        keys[sl],
+                        jnp.int32(nblur),
+                    )
+                    ext_img, cam = to_u8(ext_img[:m]), u8[sl][:m]
+                widened.append(np.concatenate([ext_img, cam], axis=2))
+            fx, b, d_px = float(plan.K[0, 0]), rcfg.baseline_m, ext_cols[1]
             sd = np.stack(
                 [
-                    sgbm_depth(a, b, float(plan.K[0, 0]), rcfg.baseline_m, plan.stereo_cfg)
-                    for a, b in pairs
+                    sgbm_depth(a, r, fx, b, scfg, pad_left=d_px)
+                    for a, r in zip(*widened, strict=True)
                 ]
             )
         else:
@@ -245,7 +355,12 @@ def iter_simulation(plan: Plan, *, batch: int = 8) -> Iterator[dict[str, np.ndar
 
 
 def per_frame_meta(plan: Plan, gains, brightness, over, under) -> dict[str, list]:
-    """Per-frame lists for ``meta``: segment labels, exposure, motion (JSON-serialisable)."""
+    """Per-frame lists for ``meta``: segment labels, exposure, motion (JSON-serialisable).
+
+    ``segments`` are the flight's mode labels (:data:`~introspect_jax.world.flight.SEGMENT_LABELS`),
+    ``radiance_scale`` the scene radiance factor (``exposure`` events), ``close_obstacle_m`` the
+    distance from the camera centre to the nearest trunk surface (1000 without trees).
+    """
     fl, ecfg = plan.flight, plan.effects
     fx = float(plan.K[0, 0])
     ang = np.linalg.norm(fl.omega_c, axis=-1)
@@ -261,6 +376,21 @@ def per_frame_meta(plan: Plan, gains, brightness, over, under) -> dict[str, list
         vs = plan.K[1, 1] * sun_c[:, 1] / sun_c[:, 2] + plan.K[1, 2]
     sun_in_view = (sun_c[:, 2] > 0) & (us >= 0) & (us < w) & (vs >= 0) & (vs < h)
     f = lambda a: [round(float(x), 6) for x in a]
+    n = fl.T_w_c.shape[0]
+    scale = np.ones(n) if fl.radiance_scale is None else np.asarray(fl.radiance_scale)
+    # Nearest trunk surface to the camera centre (from the forest's geometry), metres.
+    near = np.full(n, 1e3)
+    t = plan.forest
+    if t.num_trees:
+        p = fl.T_w_c[:, :3, 3]
+        for i in range(0, n, 256):
+            d = point_segment_distance(
+                p[i : i + 256],
+                t.trunk_base.astype(np.float64),
+                t.trunk_axis.astype(np.float64),
+                t.trunk_height.astype(np.float64),
+            )
+            near[i : i + 256] = (d - t.trunk_radius[None].astype(np.float64)).min(1)
     return {
         "segments": list(fl.labels),
         "exposure_gain": f(gains),
@@ -271,6 +401,8 @@ def per_frame_meta(plan: Plan, gains, brightness, over, under) -> dict[str, list
         "speed_mps": f(np.linalg.norm(fl.vel_c, axis=-1)),
         "blur_px": f(blur),
         "sun_in_view": [bool(x) for x in sun_in_view],
+        "radiance_scale": f(scale),
+        "close_obstacle_m": f(near),
     }
 
 
