@@ -210,7 +210,14 @@ def auto_exposure_gains(brightness: jax.Array, cfg: EffectsConfig, initial_gain=
         return g, jnp.float32(cfg.fixed_gain)
     lo, hi = cfg.ae_min_gain, cfg.ae_max_gain
     g0 = jnp.clip(cfg.ae_target / b[0], lo, hi) if initial_gain is None else initial_gain
-    g0 = jnp.asarray(g0, jnp.float32)
+    return _auto_exposure_scan(b, jnp.asarray(g0, jnp.float32), cfg)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _auto_exposure_scan(b: jax.Array, g0: jax.Array, cfg: EffectsConfig):
+    """The gain recursion of :func:`auto_exposure_gains`, jitted once per config and length (an
+    eager ``lax.scan`` of a fresh closure compiles again on every call)."""
+    lo, hi = cfg.ae_min_gain, cfg.ae_max_gain
 
     def step(g, bt):
         nxt = jnp.clip(g * (cfg.ae_target / (g * bt)) ** cfg.ae_rate, lo, hi)

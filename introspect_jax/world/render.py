@@ -155,14 +155,23 @@ class Scene(NamedTuple):
     palette: Palette
 
 
+# Smallest padded row count of a scene's trees and of its bushes. Every built-in forest preset
+# at its default area (73-307 trees, 84-282 bushes) fits it, so a run over the presets compiles
+# each renderer once per image size instead of once per power-of-two bucket (about 2.3 s per
+# renderer and bucket at 160x120, three renderers per stereo sequence); the padding rows only
+# enter the per-strip candidate selection (a few flops per row and strip, no pixel work).
+SCENE_MIN_ROWS = 512
+
+
 def _bucket(n: int, minimum: int) -> int:
     return max(minimum, 1 << max(0, int(np.ceil(np.log2(max(n, 1))))))
 
 
 def make_scene(forest: Forest, forest_cfg: ForestConfig, render_cfg: RenderConfig) -> Scene:
-    """Pads ``forest`` to power-of-two sizes (at least the per-view counts) and puts it on device."""
-    nt = _bucket(forest.num_trees, render_cfg.max_trees)
-    nb = _bucket(forest.num_bushes, render_cfg.max_bushes)
+    """Pads ``forest`` to power-of-two sizes (at least :data:`SCENE_MIN_ROWS` and the per-view
+    counts) and puts it on device."""
+    nt = _bucket(forest.num_trees, max(render_cfg.max_trees, SCENE_MIN_ROWS))
+    nb = _bucket(forest.num_bushes, max(render_cfg.max_bushes, SCENE_MIN_ROWS))
 
     def pad(a, n, fill=0.0):
         a = np.asarray(a, np.float32)
