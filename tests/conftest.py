@@ -4,8 +4,8 @@ The persistent compilation cache (``jax_compilation_cache_dir``) lives in a fres
 folder for each test session: the many tests that build the same jitted functions (the VO
 step, the renderer, the depth CNN's train step, the two-stack network at the smoke size) in
 new closures retrace them but load XLA's compiled code instead of compiling it again. It is
-the same executable, so results are bit for bit those of a fresh compilation; nothing is kept
-between sessions. Subprocesses started by tests do not inherit it (it is set through
+the same executable, so results are bit for bit those of a fresh compilation; the two xdist
+workers share it (what one compiled, the other loads); nothing is kept between sessions. Subprocesses started by tests do not inherit it (it is set through
 ``jax.config``, not the environment).
 """
 
@@ -22,8 +22,15 @@ import jax  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
-_CACHE = tempfile.mkdtemp(prefix="introspect-jax-xla-cache-")
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+# One cache for the xdist controller and its workers: the controller makes the folder before
+# it starts the workers, which inherit its environment (and must not delete it on exit).
+_ENV = "INTROSPECT_JAX_TEST_XLA_CACHE"
+if os.environ.get(_ENV) and "PYTEST_XDIST_WORKER" in os.environ:
+    _CACHE = os.environ[_ENV]
+else:
+    _CACHE = tempfile.mkdtemp(prefix="introspect-jax-xla-cache-")
+    os.environ[_ENV] = _CACHE
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
