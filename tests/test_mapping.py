@@ -226,3 +226,40 @@ def test_regularise_removes_isolated_and_fills_holes():
     assert bool(out.valid[11, 11]) and float(out.idepth[11, 11]) == pytest.approx(0.5, abs=0.02)
     assert float(out.idepth[10, 10]) == pytest.approx(0.5, abs=1e-6)
     assert float(out.idepth[9, 9]) == pytest.approx(0.8, abs=1e-6)
+
+
+def test_compacted_search_equals_the_whole_image_search(views, monkeypatch):
+    """The search runs on the candidate pixels gathered into the smallest tier that holds them
+    (SEARCH_TIERS); the whole-image buffer is the reference. Tier 0 (a quarter of the pixels)
+    on a map whose image has texture on a fifth of the image, a larger one on the full one;
+    the same results, and under vmap (where lax.switch runs every tier) too."""
+    cfg = mp.MappingConfig()
+    img0, dep0, img1 = views["images"][0], views["depths"][0], views["images"][1]
+    W = SIZE[0]
+    flat = img0.copy()
+    flat[:, W // 5 :] = 0.5  # no gradient right of the first fifth: few candidates
+    T = _T(views, 1)
+    K = jnp.asarray(views["K"])
+    maps = [mp.init_from_depth(flat, dep0, cfg), mp.init_from_depth(img0, dep0, cfg)]
+
+    def search(dmap):
+        return mp.stereo_search(dmap, jnp.asarray(img1), T, K, cfg)
+
+    cand = [float(np.mean(np.asarray(mp.gradient_mask(m.image, cfg.min_grad)))) for m in maps]
+    assert cand[0] < mp.SEARCH_TIERS[0] < cand[1]  # the two maps take different tiers
+    got = [jax.jit(search)(m) for m in maps]
+    batched = jax.jit(jax.vmap(search))(jax.tree.map(lambda *a: jnp.stack(a), *maps))
+    monkeypatch.setattr(mp, "SEARCH_TIERS", (1.0,))
+    want = [jax.jit(search)(m) for m in maps]
+    for k, (a, b) in enumerate(zip(got, want, strict=True)):
+        assert int(b.ok.sum()) > 100
+        # The same elementwise float32 program on gathered pixels: equal up to the fusion's
+        # rounding (~1 ulp), which can flip a threshold test only on a rare pixel.
+        assert np.mean(np.asarray(a.ok) == np.asarray(b.ok)) > 0.999
+        both = np.asarray(a.ok & b.ok)
+        np.testing.assert_allclose(
+            np.asarray(a.idepth)[both], np.asarray(b.idepth)[both], rtol=1e-5
+        )
+        np.testing.assert_allclose(np.asarray(a.var)[both], np.asarray(b.var)[both], rtol=1e-4)
+        for name in ("idepth", "var", "ok"):
+            np.testing.assert_array_equal(getattr(batched, name)[k], getattr(a, name))

@@ -208,6 +208,14 @@ def _proj(K, R, t, x, d):
     return uv, ok
 
 
+# Capacities (fractions of the image's pixels) of the compacted epipolar search: the search
+# runs on the candidate pixels only (gradient, line and pattern tests, which do not need the
+# search), gathered into the smallest of these buffers that holds them all (lax.switch), so
+# its cost follows the semi-dense map's size (22-46 % of the pixels on the built-in forest at
+# 160x120) and no candidate is ever dropped; the last tier is the whole image.
+SEARCH_TIERS = (0.25, 0.5, 1.0)
+
+
 def stereo_search(
     dmap: DepthMap, image_cur: jax.Array, T_cur_kf: jax.Array, K: jax.Array, cfg: MappingConfig
 ) -> StereoObservation:
@@ -221,12 +229,17 @@ def stereo_search(
     frame at each ``d_s``. The best SSD is refined by a parabola; the observation variance is
     ``alpha^2 (sigma_geo^2 + sigma_photo^2 + sigma_sampling^2)`` with ``alpha`` the inverse
     depth per pixel along the line.
+
+    Only candidates are searched: pixels passing the tests that do not need the search (the
+    gradient mask, a defined epipolar line, the reference pattern inside the keyframe, the
+    epipolar angle and the gradient along the line); the others can never be ``ok``. They are
+    compacted into a buffer of :data:`SEARCH_TIERS` size, searched, and scattered back: the
+    result is the per-pixel search's.
     """
     H, W = dmap.image.shape
     R = T_cur_kf[:3, :3]
     t = T_cur_kf[:3, 3]
     x, uv0 = _rays(K, H, W)
-    S = cfg.num_samples
     sigma = jnp.sqrt(jnp.maximum(dmap.var, 0.0))
     valid = dmap.valid
     centre = jnp.where(valid, dmap.idepth, 0.5 * (cfg.idepth_min + cfg.idepth_max))
@@ -262,31 +275,75 @@ def stereo_search(
         K, R, t, x_pat, jnp.broadcast_to(centre[..., None], centre.shape + ks.shape)
     )
     off = cur_pat0 - cur_pat0[:, :, 2:3, :]  # (H, W, 5, 2) pattern offsets in the current image
+    # Disparity errors (Engel et al. 2013, eqs. 6-8): the geometric and photometric terms.
+    g = image_gradients(dmap.image)
+    g2 = jnp.sum(g * g, -1)
+    gl = g[..., 0] * e[..., 0] + g[..., 1] * e[..., 1]
+    cos2 = gl * gl / jnp.maximum(g2, 1e-12)
+    geo = cfg.geo_sigma_px**2 / jnp.maximum(cos2, 1e-6)
+    grad_along = jnp.sum(jnp.diff(ref_vals, axis=-1) ** 2, -1)
+    photo = 4.0 * cfg.sigma_i**2 / jnp.maximum(grad_along, 1e-12)
+    cand = (
+        gradient_mask(dmap.image, cfg.min_grad)
+        & line_ok
+        & ref_in
+        & (cos2 >= cfg.min_epl_angle**2)
+        & (grad_along >= cfg.min_epl_grad2)
+    )
+    flat = lambda a: a.reshape((H * W,) + a.shape[2:])
+    per_pixel = tuple(map(flat, (x, lo, hi, off, ref_vals, geo + photo, valid)))
+    search = lambda *a: _line_search(image_cur, K, R, t, cfg, *a)
+    cand_f = cand.reshape(-1)
+    count = jnp.sum(cand_f)
+    caps = sorted({max(1, min(H * W, int(round(f * H * W)))) for f in SEARCH_TIERS} | {H * W})
+
+    def tier(cap):
+        def run(_):
+            (idx,) = jnp.nonzero(cand_f, size=cap, fill_value=0)
+            d_obs, var_obs, ok = search(*(a[idx] for a in per_pixel))
+            ok = ok & (jnp.arange(cap) < count)  # the buffer's unused tail
+            at = jnp.where(ok, idx, H * W)  # out of bounds: dropped
+            put = lambda v: jnp.zeros((H * W,), v.dtype).at[at].set(v, mode="drop")
+            return put(d_obs), put(var_obs), put(ok)
+
+        return run
+
+    which = jnp.sum(count > jnp.asarray(caps[:-1], count.dtype))
+    d_obs, var_obs, ok = jax.lax.switch(which, [tier(c) for c in caps], None)
+    shape = lambda a: a.reshape(H, W)
+    return StereoObservation(shape(d_obs), shape(var_obs), shape(ok) & cand)
+
+
+def _line_search(image_cur, K, R, t, cfg: MappingConfig, x, lo, hi, off, ref_vals, err, valid):
+    """The two-stage search of :func:`stereo_search` on P pixels: rays ``x`` (P, 3), interval
+    ``lo``, ``hi`` (P,), pattern offsets ``off`` (P, 5, 2) and values ``ref_vals`` (P, 5),
+    the geometric + photometric error ``err`` (P,) in px^2, ``valid`` (P,) a prior estimate;
+    returns ``(d_obs, var_obs, ok)`` (P,) (``ok`` without the candidate tests)."""
+    S = cfg.num_samples
 
     def ssd_at(ds):
-        """SSD (H, W, S) of the pattern at inverse depths ds (H, W, S); inf where outside."""
-        uv_s, front = _proj(K, R, t, x[:, :, None, :], ds)  # (H, W, S, 2)
-        cur_uv = uv_s[:, :, :, None, :] + off[:, :, None, :, :]  # (H, W, S, 5, 2)
+        """SSD (P, S) of the pattern at inverse depths ds (P, S); inf where outside."""
+        uv_s, front = _proj(K, R, t, x[:, None, :], ds)  # (P, S, 2)
+        cur_uv = uv_s[:, :, None, :] + off[:, None, :, :]  # (P, S, 5, 2)
         cur_vals, cur_in = bilinear_sample(image_cur, cur_uv)
-        ssd = jnp.sum((cur_vals - ref_vals[:, :, None, :]) ** 2, -1)
+        ssd = jnp.sum((cur_vals - ref_vals[:, None, :]) ** 2, -1)
         return jnp.where(jnp.all(cur_in, -1) & front, ssd, jnp.inf), uv_s
 
     take = lambda a, i: jnp.take_along_axis(a, i[..., None], -1)[..., 0]
     s = jnp.linspace(0.0, 1.0, S, dtype=jnp.float32)
     # Stage 1: S samples over the whole interval.
-    ds1 = lo[..., None] + (hi - lo)[..., None] * s[None, None, :]  # (H, W, S)
+    ds1 = lo[:, None] + (hi - lo)[:, None] * s[None, :]  # (P, S)
     ssd1, uv1 = ssd_at(ds1)
     best1 = jnp.argmin(ssd1, -1)
     interior1 = (best1 > 0) & (best1 < S - 1)
     # Second best away from the minimum (|s - best| > 2), for the uniqueness test.
-    far = jnp.abs(jnp.arange(S)[None, None, :] - best1[..., None]) > 2
+    far = jnp.abs(jnp.arange(S)[None, :] - best1[:, None]) > 2
     second = jnp.min(jnp.where(far, ssd1, jnp.inf), -1)
-    line_len = jnp.linalg.norm(uv1[:, :, -1] - uv1[:, :, 0], axis=-1)
+    line_len = jnp.linalg.norm(uv1[:, -1] - uv1[:, 0], axis=-1)
     # Stage 2: S samples between the neighbours of the stage-1 minimum.
-    lo2 = take(ds1, jnp.clip(best1 - 1, 0, S - 1))
-    hi2 = take(ds1, jnp.clip(best1 + 1, 0, S - 1))
-    lo, hi = lo2, hi2
-    ds = lo[..., None] + (hi - lo)[..., None] * s[None, None, :]
+    lo = take(ds1, jnp.clip(best1 - 1, 0, S - 1))
+    hi = take(ds1, jnp.clip(best1 + 1, 0, S - 1))
+    ds = lo[:, None] + (hi - lo)[:, None] * s[None, :]
     ssd, uv_s = ssd_at(ds)
     best = jnp.argmin(ssd, -1)
     e0 = take(ssd, best)
@@ -299,42 +356,28 @@ def stereo_search(
     step_d = (hi - lo) / (S - 1)
     d_obs = take(ds, best) + delta * step_d
     # Pixel step along the line at the match.
-    uvb = jnp.take_along_axis(uv_s, best[..., None, None], 2)[:, :, 0]
-    uvn = jnp.take_along_axis(uv_s, jnp.clip(best + 1, 0, S - 1)[..., None, None], 2)[:, :, 0]
-    uvp = jnp.take_along_axis(uv_s, jnp.clip(best - 1, 0, S - 1)[..., None, None], 2)[:, :, 0]
+    at = lambda i: jnp.take_along_axis(uv_s, i[:, None, None], 1)[:, 0]
+    uvb, uvn, uvp = at(best), at(jnp.clip(best + 1, 0, S - 1)), at(jnp.clip(best - 1, 0, S - 1))
     n_steps = jnp.where(interior, 2.0, 1.0)
     step_px = (
-        jnp.linalg.norm(jnp.where(interior[..., None], uvn - uvp, uvn - uvb + uvb - uvp), axis=-1)
+        jnp.linalg.norm(jnp.where(interior[:, None], uvn - uvp, uvn - uvb + uvb - uvp), axis=-1)
         / n_steps
     )
     step_px = jnp.maximum(step_px, 1e-6)
     alpha = step_d / step_px
-    # Disparity errors (Engel et al. 2013, eqs. 6-8).
-    g = image_gradients(dmap.image)
-    g2 = jnp.sum(g * g, -1)
-    gl = g[..., 0] * e[..., 0] + g[..., 1] * e[..., 1]
-    cos2 = gl * gl / jnp.maximum(g2, 1e-12)
-    geo = cfg.geo_sigma_px**2 / jnp.maximum(cos2, 1e-6)
-    grad_along = jnp.sum(jnp.diff(ref_vals, axis=-1) ** 2, -1)
-    photo = 4.0 * cfg.sigma_i**2 / jnp.maximum(grad_along, 1e-12)
     samp = jnp.where(sub, 0.05, 0.5) * step_px**2
-    var_obs = alpha**2 * (geo + photo + samp)
+    var_obs = alpha**2 * (err + samp)
     ok = (
-        gradient_mask(dmap.image, cfg.min_grad)
-        & line_ok
-        & ref_in
-        & jnp.isfinite(e0)
+        jnp.isfinite(e0)
         & (e0 < cfg.max_ssd)
         & (e0 <= cfg.max_ssd_ratio * second)
-        & (cos2 >= cfg.min_epl_angle**2)
-        & (grad_along >= cfg.min_epl_grad2)
         & (var_obs < cfg.max_var)
         & (d_obs > 0)
         & (valid | ((line_len >= cfg.min_new_line_px) & interior1))
         & jnp.isfinite(d_obs)
         & jnp.isfinite(var_obs)
     )
-    return StereoObservation(jnp.where(ok, d_obs, 0.0), jnp.where(ok, var_obs, 0.0), ok)
+    return jnp.where(ok, d_obs, 0.0), jnp.where(ok, var_obs, 0.0), ok
 
 
 def fuse(dmap: DepthMap, obs: StereoObservation, cfg: MappingConfig) -> DepthMap:
