@@ -1,13 +1,16 @@
 """Introspection dataset generation: labelled frames per second of the whole chain, per stage.
 
-The chain the introspection run applies to every sequence, at the demo size (160x120, 80-frame
-flights): simulate (render both views, camera effects, SGBM stereo ground truth), the three
+The chain the introspection run applies to every sequence, at the demo size (160x120, 100-frame
+flights as the demo's): simulate (render both views, camera effects, SGBM stereo ground truth), the three
 perception systems (direct VO; depth CNN and patch regression, fitted once on a separate
 flight, their fit reported apart), the targets (the planner's labels from each system's map,
 from the ground truth and from exact depth) and the TV-L1 flow of the introspection network's
-input. Each stage runs sequence by sequence, as ``train_introspection.py`` runs it today; the
-first sequence compiles every jitted function and is reported apart, the figures are over the
-following ``--sequences``. The issue's aim is 50 labelled frames/s for the whole chain.
+input. Each stage runs sequence by sequence and one stage after the other, as the run does
+(a second thread for the flow, overlapping the targets, measured no faster in the demo run:
+the VO already keeps both cores busy); the first sequence compiles every jitted function and is reported apart, the figures are the
+median over the following ``--sequences`` (the forest types in turn). Nothing is batched
+across sequences: vmapping the VO step over 2-8 sequences measured no faster per sequence on
+this 2-core CPU (XLA already uses both cores). The issue's aim is 50 labelled frames/s.
 
   python benchmarks/dataset.py                 # 4 timed sequences after one warm-up
   python benchmarks/dataset.py --sequences 8
@@ -23,6 +26,7 @@ import time
 
 import numpy as np
 
+from introspect_jax.data.flow_store import extract_flow_store
 from introspect_jax.introspection import dataset as D
 from introspect_jax.perception.registry import make_perception
 from introspect_jax.planning.library import trajectory_library
@@ -34,7 +38,7 @@ PRESETS = ("summer", "winter", "high_density", "low_density")
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sequences", type=int, default=4, help="timed sequences (after a warm-up)")
-    ap.add_argument("--frames", type=int, default=80)
+    ap.add_argument("--frames", type=int, default=100)
     args = ap.parse_args()
     size = (160, 120)
     cfg = D.IntrospectionDataConfig()
@@ -80,8 +84,6 @@ def main() -> None:
                 D.sequence_targets(out, truth, K, paths, cfg, **known)
             row["targets"] = time.perf_counter() - t
             t = time.perf_counter()
-            from introspect_jax.data.flow_store import extract_flow_store
-
             extract_flow_store([seq], os.path.join(tmp, "store"), ex, progress=False)
             row["flow"] = time.perf_counter() - t
             if k == 0:

@@ -2,7 +2,7 @@
 
 Examples:
   python experiments/make_forest.py                        # the demo forest, a few minutes
-  python experiments/make_forest.py --config paper         # 60 x 1000 frames at 320x240
+  python experiments/make_forest.py --config paper         # 70 x 1000 frames at 320x240
   python experiments/make_forest.py --set num_sequences=12 --set image_size=[640,480]
   python experiments/make_forest.py --set 'presets=["winter"]' --set effects=false
   python experiments/make_forest.py --samples docs/images   # the docs' sample images
@@ -23,7 +23,7 @@ from introspect_jax.runs import forest
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = make_parser(__doc__, data=True)
+    parser = make_parser(__doc__, data=True, extra_presets=forest.EXTRA_PRESETS)
     parser.add_argument(
         "--samples", metavar="DIR", help="write the documentation's sample images into DIR"
     )

@@ -2,6 +2,7 @@
 
     python experiments/train_introspection.py                    # built-in forest, ~15 CPU min
     python experiments/train_introspection.py --config smoke     # seconds
+    python experiments/train_introspection.py --config eval      # the docs' figures, < 1 h
     python experiments/train_introspection.py --config paper \\
         --train /data/bird/seq_00 ... --val /data/bird/seq_40 ... --test /data/bird/seq_50 ... \\
         --imagenet-weights bvlc_alexnet.npy --temporal-weights checkpoints/pretrain_flow/paper
@@ -32,7 +33,7 @@ from introspect_jax.runs import forest, introspection
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = make_parser(__doc__, data=True)
+    parser = make_parser(__doc__, data=True, extra_presets=forest.EXTRA_PRESETS)
     parser.add_argument("--train", nargs="+", default=[], help="training sequence folders")
     parser.add_argument("--val", nargs="+", default=[], help="validation sequence folders")
     parser.add_argument("--test", nargs="+", default=[], help="test sequence folders")
@@ -68,7 +69,8 @@ def main(argv: list[str] | None = None) -> dict:
             introspection.temporal_init(temporal, cfg)
         except WeightFileError as e:
             parser.error(f"--temporal-weights: {e}")
-    results = introspection.run(
+    run = introspection.run_seeds if cfg.seeds else introspection.run
+    results = run(
         cfg,
         workdir,
         train_sequences=split["train"],

@@ -43,19 +43,29 @@ from introspect_jax.runs import DATA_ROOT, default_workdir
 C = TypeVar("C", bound=Config)
 
 
-def add_config_args(parser: argparse.ArgumentParser, *, default_preset: str = "demo") -> None:
+def add_config_args(
+    parser: argparse.ArgumentParser,
+    *,
+    default_preset: str = "demo",
+    extra_presets: tuple[str, ...] = (),
+) -> None:
     """Adds ``--config`` (a preset name or a JSON file), ``--preset`` (the same, names only),
-    ``--set key=value``, ``--workdir`` and ``--no-progress``."""
+    ``--set key=value``, ``--workdir`` and ``--no-progress``. ``extra_presets``: the script's
+    own presets besides :data:`~introspect_jax.configs.PRESETS` (e.g. ``eval``)."""
+    names = (*PRESETS, *extra_presets)
+    extra = "".join(f", {n}" for n in extra_presets)
+    parser.set_defaults(presets=names)
     parser.add_argument(
         "--preset",
-        choices=PRESETS,
+        choices=names,
         default=default_preset,
-        help="size preset: smoke (seconds), demo (CPU minutes), paper (GPU)",
+        help=f"size preset: smoke (seconds), demo (CPU minutes), paper (GPU){extra}",
     )
     parser.add_argument(
         "--config",
         default="",
-        help="a preset name (smoke, demo, paper) or a config JSON file (overrides --preset)",
+        help=f"a preset name (smoke, demo, paper{extra}) or a config JSON file (overrides "
+        "--preset)",
     )
     parser.add_argument(
         "--set",
@@ -90,15 +100,17 @@ def add_distributed_args(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def make_parser(doc: str, *, data: bool = False) -> argparse.ArgumentParser:
+def make_parser(
+    doc: str, *, data: bool = False, extra_presets: tuple[str, ...] = ()
+) -> argparse.ArgumentParser:
     """The parser every experiment script starts from: the config flags, the distributed
     flags and, with ``data``, ``--data-root``. ``doc`` is the script's docstring (its first
-    paragraph is the description, the rest the epilog)."""
+    paragraph is the description, the rest the epilog); ``extra_presets`` the script's own."""
     head, _, rest = doc.strip().partition("\n\n")
     parser = argparse.ArgumentParser(
         description=head, epilog=rest, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    add_config_args(parser)
+    add_config_args(parser, extra_presets=extra_presets)
     add_distributed_args(parser)
     if data:
         parser.add_argument(
@@ -122,7 +134,7 @@ def init_distributed(args: argparse.Namespace) -> bool:
 
 def resolve_config(args: argparse.Namespace, cls: type[C], preset_fn: Callable[[str], C]) -> C:
     """The config from ``--config`` or ``--preset``, with ``--set`` overrides applied."""
-    if args.config in PRESETS:
+    if args.config in getattr(args, "presets", PRESETS):
         args.preset, args.config = args.config, ""
     if args.config:
         if not os.path.isfile(args.config):

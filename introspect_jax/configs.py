@@ -278,9 +278,11 @@ class Config:
         return cls.from_dict(json.loads(text))
 
 
-def check_preset(name: str) -> str:
-    if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; choose one of {PRESETS}")
+def check_preset(name: str, extra: tuple[str, ...] = ()) -> str:
+    """``name`` when it is one of :data:`PRESETS` (or of a script's ``extra`` presets)."""
+    names = (*PRESETS, *extra)
+    if name not in names:
+        raise ValueError(f"unknown preset {name!r}; choose one of {names}")
     return name
 
 

@@ -531,6 +531,68 @@ def test_target_chain_on_a_real_euroc_recording(smoke_run):
     assert (run / "chain.png").is_file()
 
 
+def test_training_seeds_share_the_data_and_average_their_gains(smoke_run):
+    """The eval protocol's seeds: one run per seed over the same data cache (copied from the
+    smoke run's: nothing is recomputed), the figures the mean over the seeds."""
+    import json
+    import shutil
+
+    from introspect_jax.runs import introspection as R
+
+    mod, root, args, _ = smoke_run
+    work = root / "seeds"
+    work.mkdir()
+    shutil.copytree(root / "run" / "cache", work / "cache")
+    argv = [a if a != str(root / "run") else str(work) for a in args]
+    res = mod.main([*argv, "--set", "seeds=[0,1]", "--set", "bootstrap=10"])
+    assert res["seeds"] == [0, 1]
+    per = [json.loads((work / f"seed_{k}" / "metrics.json").read_text()) for k in (0, 1)]
+    assert json.loads((work / "metrics.json").read_text())["seeds"] == [0, 1]
+    preds = [np.load(work / f"seed_{k}" / "predictions.npz") for k in (0, 1)]
+    assert not np.array_equal(preds[0]["vo"][:, 0], preds[1]["vo"][:, 0])  # two networks
+    for s, r in res["systems"].items():
+        for e in R.ERRORS:
+            got = r[e]["scores"]
+            if not got:  # an error constant on the test frames: no gains
+                continue
+            one = [p["systems"][s][e]["scores"] for p in per]
+            val = lambda d, n: d[n]["full"]["value"]
+            for n in ("introspection", "combination"):
+                # The mean of two float64 gains on the same frames: ~1 ulp apart.
+                want = np.mean([val(d, n) for d in one])
+                np.testing.assert_allclose(val(got, n), want, rtol=1e-12, atol=1e-12)
+                assert r["per_seed"][e][n] == [val(d, n) for d in one]
+            assert val(got, "confidence") == val(one[0], "confidence") == val(one[1], "confidence")
+    assert "mean over training seeds 0, 1" in R.summary_table(res)
+    with pytest.raises(ValueError, match="run_seeds"):
+        R.run(R.preset("smoke").replace(seeds=(0, 1)), work / "x")
+
+
+def test_eval_preset_is_the_protocol_of_the_docs():
+    from introspect_jax.runs import forest as F
+    from introspect_jax.runs import introspection as R
+    from introspect_jax.world.dataset import sequence_entries
+
+    cfg = R.preset("eval")
+    assert len(cfg.seeds) >= 3 and cfg.model == R.preset("demo").model
+    entries = sequence_entries(cfg.forest)
+    for split, least in (("train", 40), ("val", 8), ("test", 20)):
+        kinds = [e["preset"] for e in entries if e["split"] == split]
+        assert len(kinds) >= least and len(set(kinds)) == 4
+        assert all(kinds.count(k) == len(kinds) // 4 for k in set(kinds))  # balanced
+    assert F.folder(cfg.forest).name == "eval"
+    demo = F.preset("demo")  # the no-argument run: >= 4,000 training frames, >= 40 sequences
+    kinds = [e["preset"] for e in sequence_entries(demo) if e["split"] == "train"]
+    assert len(kinds) >= 40 and len(kinds) * demo.num_frames >= 4000
+    assert all(kinds.count(k) == len(kinds) // 4 for k in set(kinds))
+    paper = R.preset("paper").forest  # the paper's 50k training and 10k validation frames
+    splits = [e["split"] for e in sequence_entries(paper)]
+    frames = {k: splits.count(k) * paper.num_frames for k in ("train", "val", "test")}
+    assert frames == {"train": 50_000, "val": 10_000, "test": 10_000}
+    with pytest.raises(ValueError, match="seeds"):
+        R.Config(seeds=(1, 1))
+
+
 def test_one_network_per_system_reuses_the_runs_targets(smoke_run):
     # Last in this file: it rewrites the run's metrics.json (the other tests read the shared
     # network's run). The targets and flows are the run's cache; only the networks are new.

@@ -123,6 +123,19 @@ def test_combination_equals_scikit_learn_logistic_regression():
     np.testing.assert_allclose(params["b"], ref.intercept_[0], rtol=1e-5, atol=1e-6)
     p = E.combination_score(params, raw, conf)
     np.testing.assert_allclose(p, ref.predict_proba(z)[:, 1], atol=1e-6)
+    # No estimate at all (the VO on an empty map): confidence +inf, ranked above every finite
+    # one (its log at 1 above the largest finite one), never NaN; the same at test time.
+    conf_inf = conf.copy()
+    conf_inf[:5] = np.inf
+    params = E.fit_combination(raw, conf_inf, event, l2=1e-3)
+    x = np.stack([raw, np.log(conf_inf)], -1)
+    x[:5, 1] = np.log(conf[5:]).max() + 1.0
+    z = (x - x.mean(0)) / x.std(0)
+    ref = LogisticRegression(C=1 / (1e-3 * 500), tol=1e-12, max_iter=10_000).fit(z, event)
+    np.testing.assert_allclose(params["w"], ref.coef_[0], rtol=1e-5, atol=1e-6)
+    test_conf = np.array([np.inf, 1e30, 1.0])  # beyond the cap: as the cap
+    p = E.combination_score(params, np.zeros(3), test_conf)
+    assert np.isfinite(p).all() and p[0] == p[1]
 
 
 def test_gain_at_rejection_against_a_direct_computation():

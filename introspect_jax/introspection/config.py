@@ -85,6 +85,12 @@ class IntrospectionConfig(Config):
     # rejection rates at which gains are reported besides the whole curve.
     bootstrap: int = 1000
     rejection_rates: tuple[float, ...] = (0.1, 0.2, 0.3)
+    # Training seeds of the eval protocol: empty = one run with loop.seed; else one run per
+    # seed (its network(s), regressors and calibration; loop.seed = the seed) in
+    # <workdir>/seed_<k> over one data cache, and the figures are the mean over the seeds,
+    # with intervals by a bootstrap over the test sequences of that mean
+    # (runs.introspection.run_seeds).
+    seeds: tuple[int, ...] = ()
     # Alert threshold on the score (the paper's 0.5).
     threshold: float = 0.5
     # Normalisation of the frame for the spatial stack ("unit", "caffe", "torchvision"); set
@@ -112,6 +118,8 @@ class IntrospectionConfig(Config):
             raise ValueError(f"C_times_frames must be positive values, got {self.C_times_frames}")
         if any(not 0 < r < 1 for r in self.rejection_rates):
             raise ValueError(f"rejection_rates must lie in (0, 1), got {self.rejection_rates}")
+        if len(set(self.seeds)) != len(self.seeds) or any(k < 0 for k in self.seeds):
+            raise ValueError(f"seeds must be distinct values >= 0, got {self.seeds}")
         if self.failure_classes < 2:
             raise ValueError("failure_classes must be >= 2")
         for e in self.bin_edges:

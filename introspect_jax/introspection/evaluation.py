@@ -139,9 +139,19 @@ def fit_calibrated_regressor(
 # Introspection + confidence.
 
 
-def _features(raw, confidence):
+def _features(raw, confidence, cap):
+    """(raw, log confidence) with the log confidence at most ``cap``: a perception without an
+    estimate has confidence +inf ("no confidence at all", the VO on an empty map), which
+    ranks above every finite value, as the cap does."""
     conf = np.log(np.maximum(np.asarray(confidence, np.float64), 1e-12))
-    return np.stack([np.asarray(raw, np.float64), conf], -1)
+    return np.stack([np.asarray(raw, np.float64), np.minimum(conf, cap)], -1)
+
+
+def _log_cap(confidence) -> float:
+    """1 above the largest finite log confidence (0 if none is finite)."""
+    conf = np.log(np.maximum(np.asarray(confidence, np.float64), 1e-12))
+    finite = conf[np.isfinite(conf)]
+    return float(finite.max() + 1.0) if len(finite) else 0.0
 
 
 def fit_combination(
@@ -149,8 +159,10 @@ def fit_combination(
 ) -> dict[str, np.ndarray]:
     """Logistic regression of the failure event on (raw introspection score, log confidence),
     standardised, by Newton's method with an ``l2`` penalty on the weights (not the bias);
-    returns ``{"mean", "scale", "w", "b"}`` for :func:`combination_score`."""
-    x = _features(raw_val, confidence_val)
+    returns ``{"mean", "scale", "w", "b", "cap"}`` for :func:`combination_score` (``cap``: the
+    log confidence given to an infinite confidence, from the validation frames)."""
+    cap = _log_cap(confidence_val)
+    x = _features(raw_val, confidence_val, cap)
     e = np.asarray(event_val, np.float64)
     mean, scale = x.mean(0), x.std(0)
     scale = np.where(scale > 0, scale, 1.0)
@@ -165,12 +177,15 @@ def fit_combination(
         theta -= step
         if np.max(np.abs(step)) < 1e-10:
             break
-    return {"mean": mean, "scale": scale, "w": theta[:2], "b": np.asarray(theta[2])}
+    return {
+        "mean": mean, "scale": scale, "w": theta[:2], "b": np.asarray(theta[2]),
+        "cap": np.asarray(cap),
+    }  # fmt: skip
 
 
 def combination_score(params: Mapping[str, np.ndarray], raw, confidence) -> np.ndarray:
     """float64 (N,) probability of the failure event from :func:`fit_combination`'s fit."""
-    x = (_features(raw, confidence) - params["mean"]) / params["scale"]
+    x = (_features(raw, confidence, float(params["cap"])) - params["mean"]) / params["scale"]
     return 1.0 / (1.0 + np.exp(-(x @ params["w"] + params["b"])))
 
 
@@ -191,7 +206,9 @@ def report(
     Args:
       errors: ``{error name: (N,)}`` (NaN where undefined: those frames are left out of that
         error's figures).
-      scores: ``{score name: (N,)}`` failure scores, higher = more likely to fail.
+      scores: ``{score name: (N,) or (S, N)}`` failure scores, higher = more likely to fail;
+        with S rows (e.g. one per training seed) each statistic and the AUROC are the mean of
+        the rows' (every row on the same resample).
       groups: (N,) the test sequence of each frame (the bootstrap resamples sequences).
       cfg: ``rejection_rates``, ``bootstrap``, ``efr_points``.
     Returns:
@@ -214,16 +231,20 @@ def report(
             continue
         fail = e > np.median(e)
         for sname, sc in scores.items():
-            s = np.asarray(sc, np.float64)[ok]
+            rows = np.atleast_2d(np.asarray(sc, np.float64))[:, ok]
 
-            def stat(idx, s=s, e=e):
-                return M.score_gains(
-                    e[idx], s[idx], rates=cfg.rejection_rates, num_points=cfg.efr_points
-                )
+            def stat(idx, rows=rows, e=e):
+                per = [
+                    M.score_gains(
+                        e[idx], s[idx], rates=cfg.rejection_rates, num_points=cfg.efr_points
+                    )
+                    for s in rows
+                ]
+                return {k: float(np.mean([p[k] for p in per])) for k in per[0]}
 
             r = M.bootstrap_groups(g, stat, num_samples=cfg.bootstrap, seed=seed)
             one_class = fail.all() or not fail.any()
-            r["auroc"] = None if one_class else float(M.auroc(fail, s))
+            r["auroc"] = None if one_class else float(np.mean([M.auroc(fail, s) for s in rows]))
             res["scores"][sname] = r
         out[ename] = res
     return out

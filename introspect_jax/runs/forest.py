@@ -29,29 +29,41 @@ from introspect_jax.world.dataset import DatasetConfig, sequence_entries, write_
 Config = DatasetConfig
 
 
+# The presets of the introspection run besides smoke / demo / paper.
+EXTRA_PRESETS = ("eval",)
+
+
 def preset(name: str) -> DatasetConfig:
-    """``smoke`` (4 x 10 frames at 96x72: 1 training, 2 validation, 1 test sequence, seconds), ``demo`` (12 x 80
-    frames at 160x120: 6 training, 3 validation, 3 test sequences, a few CPU minutes),
-    ``paper`` (60 x 1000 frames at 320x240: 40 / 10 / 10)."""
-    check_preset(name)
+    """``smoke`` (4 x 10 frames at 96x72: 1 training, 2 validation, 1 test sequence, seconds), ``demo`` (48 x 100
+    frames at 160x120: 40 training, 4 validation, 4 test sequences, each split balanced over
+    the four forest types; about 10 CPU minutes),
+    ``paper`` (70 x 1000 frames at 320x240: 50 / 10 / 10, the paper's 50k training and 10k
+    validation frames, and 10k test frames); ``eval`` (96 x 100 frames at
+    160x120: 56 / 16 / 24, each split balanced over the forest types: the eval protocol's)."""
+    check_preset(name, EXTRA_PRESETS)
+    if name == "eval":  # the eval protocol's: 24 test sequences, 16 validation, 56 training
+        return DatasetConfig(
+            num_sequences=96, num_frames=100, image_size=(160, 120), val_fraction=1 / 6,
+            test_fraction=1 / 4,
+        )  # fmt: skip
     if name == "smoke":
         return DatasetConfig(
             num_sequences=4, num_frames=10, image_size=(96, 72), val_fraction=0.5,
             test_fraction=0.25,
         )  # fmt: skip
-    if name == "demo":
+    if name == "demo":  # 4,000 training frames from 40 sequences, 10 of each forest type
         return DatasetConfig(
-            num_sequences=12, num_frames=80, image_size=(160, 120), val_fraction=0.25,
-            test_fraction=0.25,
+            num_sequences=48, num_frames=100, image_size=(160, 120), val_fraction=1 / 12,
+            test_fraction=1 / 12,
         )  # fmt: skip
-    return DatasetConfig(num_sequences=60, num_frames=1000, val_fraction=1 / 6, test_fraction=1 / 6)
+    return DatasetConfig(num_sequences=70, num_frames=1000, val_fraction=1 / 7, test_fraction=1 / 7)
 
 
 def folder(cfg: DatasetConfig, data_root: str | os.PathLike = DATA_ROOT) -> Path:
     """The default folder of the dataset of ``cfg``: ``<data_root>/forest/<preset>`` when
     ``cfg`` is a preset's, else ``<data_root>/forest/custom_<hash of the config>`` (so that two
     different datasets never share a folder)."""
-    name = next((n for n in PRESETS if preset(n) == cfg), None)
+    name = next((n for n in (*PRESETS, *EXTRA_PRESETS) if preset(n) == cfg), None)
     if name is None:
         name = "custom_" + hashlib.sha1(cfg.to_json().encode()).hexdigest()[:10]
     return Path(data_root) / "forest" / name

@@ -43,6 +43,7 @@ import os
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -82,8 +83,12 @@ DATA_FILE = "data.json"
 
 
 def preset(name: str) -> IntrospectionConfig:
-    """``smoke`` (a test's seconds), ``demo`` (about 15 minutes on a 2-core CPU), ``paper``."""
-    check_preset(name)
+    """``smoke`` (a test's seconds), ``demo`` (about 15 minutes on a 2-core CPU), ``paper``;
+    ``eval``: the demo's model and training on the eval protocol's forest (24 test sequences)
+    with three training seeds (:func:`run_seeds`; under an hour on a 2-core CPU)."""
+    check_preset(name, forest.EXTRA_PRESETS)
+    if name == "eval":
+        return preset("demo").replace(forest=forest.preset("eval"), seeds=(0, 1, 2))
     if name == "smoke":
         s = tiny_stack()
         data = D.IntrospectionDataConfig(
@@ -176,7 +181,8 @@ def temporal_source(path: str, preset_name: str, *, disabled: bool = False) -> t
     folder of the same preset when it holds a stack (used only when it fits); else none."""
     if path or disabled:
         return path, bool(path)
-    default = default_workdir("pretrain_flow", preset_name)
+    # The eval preset has the demo's model: the demo's pretraining fits it.
+    default = default_workdir("pretrain_flow", "demo" if preset_name == "eval" else preset_name)
     if os.path.isfile(os.path.join(default, TEMPORAL_STACK_FILE)):
         print(f"temporal stack from {default} (pretrain_flow.py)", file=sys.stderr)
         return default, False
@@ -493,6 +499,7 @@ def run(
     temporal_weights: str = "",
     temporal_required: bool = True,
     progress: bool = True,
+    cache_dir: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
     """Trains (or resumes) and evaluates the introspection model; returns ``metrics.json``.
 
@@ -509,7 +516,11 @@ def run(
       temporal_weights: a ``pretrain_flow.py`` run folder (or its ``temporal_stack.msgpack``).
       temporal_required: a temporal stack that does not fit the model is an error (else it is
         reported and the temporal stack starts from scratch).
+      cache_dir: the targets, fitted estimators and flow store (default ``workdir/cache``;
+        :func:`run_seeds` gives its runs one).
     """
+    if cfg.seeds:
+        raise ValueError(f"cfg.seeds = {cfg.seeds}: run_seeds trains one run per seed")
     t0 = time.perf_counter()
     progress = progress and parallel.is_main_process()
     workdir = ensure_writable_dir(workdir)  # before any work: a folder we can write
@@ -545,10 +556,10 @@ def run(
     }  # fmt: skip
     if parallel.is_main_process():  # what the run was trained on (read by the online example)
         (workdir / DATA_FILE).write_text(json.dumps(data_identity, indent=1, sort_keys=True))
-    cache = workdir / "cache"
+    cache = workdir / "cache" if cache_dir is None else Path(cache_dir)
     held_out = [*val_sequences, *test_sequences]  # estimators are fitted on train only
-    targets = D.build_targets(train_sequences, held_out, cache, cfg.data, progress=progress)
     store = cache / "flow_store"
+    targets = D.build_targets(train_sequences, held_out, cache, cfg.data, progress=progress)
     D.extract_flows([*train_sequences, *held_out], store, cfg.data, progress=progress)
     f_train = D.stack_targets(targets, train_sequences, systems)
     train_reader = D.FrameReader(
@@ -692,6 +703,95 @@ def run(
     return results
 
 
+def run_seeds(
+    cfg: IntrospectionConfig, workdir: str | os.PathLike, *, progress: bool = True, **kwargs
+) -> dict[str, Any]:
+    """The eval protocol: one :func:`run` per training seed of ``cfg.seeds`` (``loop.seed``
+    set to it) in ``workdir/seed_<k>``, every run over the same sequences and one data cache
+    (``workdir/cache``: the targets and flows do not depend on the seed), then the figures
+    averaged over the seeds; returns (and writes, as ``workdir/metrics.json``) them.
+
+    Per system and error, each score's normalised EFR gain (whole range and at the rejection
+    rates) is the mean over the seeds of its gain on the test frames, with a 95 % interval by
+    a bootstrap over the test sequences of that mean (the same resample for every seed); the
+    confidence baseline does not depend on the seed. Each seed's own figures are kept
+    (``per_seed``), and its run folder has its ``metrics.json``, plots and online model.
+    ``kwargs`` go to :func:`run` (the split, the weights).
+    """
+    if not cfg.seeds:
+        raise ValueError("run_seeds: cfg.seeds is empty (use run)")
+    workdir = ensure_writable_dir(workdir)
+    per_seed = {}
+    for k in cfg.seeds:
+        if progress:
+            print(f"training seed {k} ({len(per_seed) + 1} of {len(cfg.seeds)})", file=sys.stderr)
+        sub = cfg.replace(seeds=(), loop=cfg.loop.replace(seed=k))
+        folder = workdir / f"seed_{k}"
+        per_seed[k] = run(sub, folder, cache_dir=workdir / "cache", progress=progress, **kwargs)
+    results = seed_results(cfg, [workdir / f"seed_{k}" for k in cfg.seeds], per_seed)
+    if parallel.is_main_process():
+        with open(workdir / "metrics.json", "w", encoding="utf-8") as f:
+            json.dump(_jsonable(results), f, indent=2, sort_keys=True)
+    return results
+
+
+def seed_results(cfg: IntrospectionConfig, folders, per_seed: dict) -> dict[str, Any]:
+    """The figures of :func:`run_seeds` from its runs' ``predictions.npz`` (``folders``, one
+    per seed) and ``metrics.json`` contents (``per_seed``: {seed: results})."""
+    from introspect_jax.introspection import evaluation as E
+
+    seeds = list(per_seed)
+    preds = [np.load(Path(f) / "predictions.npz") for f in folders]
+    cols = [str(c) for c in preds[0]["columns"]]
+    groups = preds[0]["sequences"]
+    first = per_seed[seeds[0]]
+    for f, p in zip(folders, preds, strict=True):
+        if not np.array_equal(p["sequences"], groups) or not np.array_equal(
+            p["frames"], preds[0]["frames"]
+        ):
+            raise ValueError(f"{f}: other test frames than {folders[0]} (not one protocol)")
+    systems = {}
+    for s, r0 in first["systems"].items():
+        arrs = [np.asarray(p[s], np.float64) for p in preds]
+        col = lambda a, name: a[:, cols.index(name)]
+        errors = {e: col(arrs[0], f"{e}_error") for e in ERRORS}
+        for f, a in zip(folders, arrs, strict=True):
+            for e in ERRORS:  # the targets are the data's: the same in every run
+                if not np.array_equal(col(a, f"{e}_error"), errors[e], equal_nan=True):
+                    raise ValueError(f"{f}: other {e} errors than {folders[0]} for {s}")
+        scores = {
+            "introspection": np.stack([col(a, "score") for a in arrs]),
+            "confidence": col(arrs[0], "confidence")[None],
+            "combination": np.stack([col(a, "combination") for a in arrs]),
+        }
+        rep = E.report(errors, scores, groups, cfg)
+        full = lambda k, e, n, s=s: per_seed[k]["systems"][s][e]["scores"][n]["full"]["value"]
+        systems[s] = {
+            **rep,
+            "per_seed": {
+                e: {n: [full(k, e, n) for k in seeds] for n in ERRORS_SCORES} for e in ERRORS
+            },
+            "regressor": {
+                "C_times_frames": [
+                    per_seed[k]["systems"][s]["regressor"]["C_times_frames"] for k in seeds
+                ]
+            },
+            "alert_rate": float(np.mean([per_seed[k]["systems"][s]["alert_rate"] for k in seeds])),
+            "event_rate_test": r0["event_rate_test"],
+            "calibration_error_test": float(
+                np.mean([per_seed[k]["systems"][s]["calibration_error_test"] for k in seeds])
+            ),
+            "modes": r0["modes"],
+        }
+    keep = ("timing", "train_frames", "val_frames", "test_frames", "sequences", "networks")
+    return {
+        "seeds": seeds,
+        "systems": systems,
+        **{k: first[k] for k in keep},
+        "seconds": float(sum(r["seconds"] for r in per_seed.values())),
+    }
+
+
 def _jsonable(x):
     if isinstance(x, dict):
         return {k: _jsonable(v) for k, v in x.items()}
@@ -709,9 +809,11 @@ def summary_table(results: dict) -> str:
     the test sequences), the normalised EFR gain (0 = chance, 1 = oracle) of ours, of the
     confidence baseline and of their combination, each with its 95 % bootstrap interval over
     test sequences; then alerts, calibration and costs."""
+    seeds = results.get("seeds")
+    over = f", mean over training seeds {', '.join(map(str, seeds))}" if seeds else ""
     lines = [
         f"test: {results['test_frames']} frames of {results['sequences']['test']} sequences; "
-        "normalised EFR gain [95 % interval over sequences]",
+        f"normalised EFR gain [95 % interval over sequences]{over}",
         f"{'system':17s} {'error':7s} {'ours':>21s} {'confidence':>21s} {'combination':>21s}",
     ]
     for s, r in results["systems"].items():
