@@ -126,7 +126,7 @@ def test_observe_converges_from_noisy_depth_jit_and_vmap(views):
     pair = jax.tree.map(lambda a: jnp.stack([a, a]), m0)
     imgs = jnp.stack([jnp.asarray(views["images"][1]), jnp.asarray(views["images"][2])])
     Ts = jnp.stack([_T(views, 1), _T(views, 2)])
-    vm = jax.vmap(lambda mm, im, T: mp.observe(mm, im, T, K, cfg))(pair, imgs, Ts)
+    vm = jax.jit(jax.vmap(lambda mm, im, T: mp.observe(mm, im, T, K, cfg)))(pair, imgs, Ts)
     # vmap and the single jit are different XLA programs (K a constant in one), so they round
     # apart. The epipolar search picks the best of discrete samples: where two samples' costs
     # tie within rounding the pick flips, moving that pixel by up to ~5% of its inverse depth
@@ -230,9 +230,9 @@ def test_regularise_removes_isolated_and_fills_holes():
 
 def test_compacted_search_equals_the_whole_image_search(views, monkeypatch):
     """The search runs on the candidate pixels gathered into the smallest tier that holds them
-    (SEARCH_TIERS); the whole-image buffer is the reference. Tier 0 (a quarter of the pixels)
-    on a map whose image has texture on a fifth of the image, a larger one on the full one;
-    the same results, and under vmap (where lax.switch runs every tier) too."""
+    (SEARCH_TIERS, here a quarter, half and all of the pixels); the whole-image buffer is the
+    reference. Tier 0 on a map whose image has texture on a fifth of the image, a larger one
+    on the full one; the same results, and under vmap (where lax.switch runs every tier)."""
     cfg = mp.MappingConfig()
     img0, dep0, img1 = views["images"][0], views["depths"][0], views["images"][1]
     W = SIZE[0]
@@ -245,6 +245,7 @@ def test_compacted_search_equals_the_whole_image_search(views, monkeypatch):
     def search(dmap):
         return mp.stereo_search(dmap, jnp.asarray(img1), T, K, cfg)
 
+    monkeypatch.setattr(mp, "SEARCH_TIERS", (0.25, 0.5, 1.0))
     cand = [float(np.mean(np.asarray(mp.gradient_mask(m.image, cfg.min_grad)))) for m in maps]
     assert cand[0] < mp.SEARCH_TIERS[0] < cand[1]  # the two maps take different tiers
     got = [jax.jit(search)(m) for m in maps]

@@ -212,8 +212,10 @@ def _proj(K, R, t, x, d):
 # runs on the candidate pixels only (gradient, line and pattern tests, which do not need the
 # search), gathered into the smallest of these buffers that holds them all (lax.switch), so
 # its cost follows the semi-dense map's size (22-46 % of the pixels on the built-in forest at
-# 160x120) and no candidate is ever dropped; the last tier is the whole image.
-SEARCH_TIERS = (0.25, 0.5, 1.0)
+# 160x120) and no candidate is ever dropped; the last tier is the whole image. Each tier is
+# compiled (and under vmap every tier runs), hence two: a third at 0.25 made winter keyframes
+# 1.5x faster again but the VO's compilation longer.
+SEARCH_TIERS = (0.5, 1.0)
 
 
 def stereo_search(
