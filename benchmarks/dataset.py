@@ -103,7 +103,7 @@ def main() -> None:
         print(f"| {s} | {ms:.1f} | {1e3 / ms:.0f} |")
     print(f"| **whole chain** | **{total:.1f}** | **{1e3 / total:.1f}** (aim: 50) |")
     print(
-        "fits on one 80-frame flight (incl. compilation): "
+        f"fits on one {n}-frame flight (incl. compilation): "
         + ", ".join(f"{k} {v:.1f} s" for k, v in fit_s.items())
     )
 
