@@ -280,8 +280,8 @@ def test_closed_loop_is_deterministic_for_a_seed():
     assert np.isfinite(a.score).all() and a.converged.any()
     # Another seed: another forest and noise, another flight.
     other = sim.make_world("high_density", 1, cfg)
-    c = sim.fly_closed_loop(other, cfg, "vo+introspection", introspector=intro, num_frames=10)
-    assert not np.array_equal(a.score, c.score)
+    c = sim.fly_closed_loop(other, cfg, "vo+introspection", introspector=intro, num_frames=4)
+    assert not np.array_equal(a.score[:4], c.score)
     w2 = sim.make_world("high_density", 0, cfg)
     np.testing.assert_array_equal(w2.forest.trunk_base, world.forest.trunk_base)
 

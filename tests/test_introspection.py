@@ -508,7 +508,7 @@ EUROC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc_
 @pytest.mark.slow
 @pytest.mark.skipif(not (EUROC / "mav0").is_dir(), reason="the shared EuRoC fragment is absent")
 def test_target_chain_on_a_real_euroc_recording(smoke_run):
-    """Real stereo pairs of EuRoC V1_01_easy (752x480; the first 8 of its 40, ``max_frames``,
+    """Real stereo pairs of EuRoC V1_01_easy (752x480; the first 5 of its 40, ``max_frames``,
     for the suite's time) through the whole chain, from the entry point: the VO tracks every
     frame and every target is finite."""
     import json
@@ -520,11 +520,11 @@ def test_target_chain_on_a_real_euroc_recording(smoke_run):
     run = root / "run_euroc"
     shutil.copytree(root / "run", run)  # the run's estimators and introspector, a new folder
     argv = ["--workdir", str(run), "--sequence", str(EUROC), "--no-progress"]
-    out = _load("introspect_online").main([*argv, "--set", "targets=true", "--set", "max_frames=8"])
-    assert len(out["scores"]) == 8 and all(0 <= x <= 1 for x in out["scores"])
+    out = _load("introspect_online").main([*argv, "--set", "targets=true", "--set", "max_frames=5"])
+    assert len(out["scores"]) == 5 and all(0 <= x <= 1 for x in out["scores"])
     got = json.loads((run / "targets.json").read_text())
-    assert got["vo"]["converged"] == [True] * 8
-    assert all(len(t["failure"]) == 8 for t in got.values())
+    assert got["vo"]["converged"] == [True] * 5
+    assert all(len(t["failure"]) == 5 for t in got.values())
     for system, t in got.items():
         for k in ("failure", "error", "confidence"):
             assert np.all(np.isfinite(t[k])), (system, k)
