@@ -4,6 +4,8 @@
     python experiments/fly.py --config smoke --workdir /tmp/fly  # seconds (untrained network)
     python experiments/fly.py --config paper --introspection-run checkpoints/introspection/paper
     python experiments/fly.py --set seeds=5 --set loop.threshold=0.7
+    python experiments/fly.py --config validation               # where the loop's choices are made
+    python experiments/fly.py --config eval                     # the test protocol (12 x 60 s)
 
 Flies the simulated MAV at 1.5 m/s through low- and high-density forests, several seeds each,
 under three perception conditions: the direct VO's map ("vo"), the same with the online
@@ -28,7 +30,7 @@ from introspect_jax.runs import fly
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = make_parser(__doc__)
+    parser = make_parser(__doc__, extra_presets=fly.EXTRA_PRESETS)
     parser.add_argument(
         "--introspection-run",
         default=None,

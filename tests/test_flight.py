@@ -4,6 +4,7 @@ Every flight here uses the smoke preset's loop (64x48 frames, a light renderer) 
 jitted renderer, VO step and planner compile once for the whole module.
 """
 
+import dataclasses
 import importlib.util
 import json
 import pathlib
@@ -139,29 +140,34 @@ def test_repeated_interventions_are_reset_further_back():
 
 
 def test_maneuver_choice_is_the_planners_rule_and_keeps_to_the_allowed_ones():
+    """The "map" choice without braking is the paper's plain rule on the current map."""
     import jax.numpy as jnp
 
     from introspect_jax import planning as P
-    from introspect_jax.sim.flight import choose_maneuver
+    from introspect_jax.sim import step as S
 
     K = jnp.asarray(sim.FlightCamera(_forest(), _world().forest_cfg, (64, 48)).K, jnp.float32)
     depth = np.zeros((48, 64), np.float32)
     depth[:, :24] = 1.2  # obstacles on the left
-    state = P.initial_state([0.0, 0.0, 1.8], 0.0, 1.5)
+    mav = P.initial_state([0.0, 0.0, 1.8], 0.0, 1.5)
     pts, valid = P.depth_to_obstacles(depth, K)
     ref = int(P.choose_emergency(pts, valid, 1.8))
-    cfg = P.PlannerConfig()
-    idx, path = choose_maneuver(depth, K, state, pcfg=cfg, allowed=P.EMERGENCY_NAMES)
+    cfg = CFG.replace(maneuver_choice="map", brake=False)
+    spec = sim.flight.step_spec(cfg, "vo+introspection", 0.0)
+    state = S.initial_state(mav, spec)
+    idx, path = S.start_maneuver(state, depth, K, spec)
     assert int(idx) == ref
     # float32 paths: the start within ~1 ulp of 1.8 m; the end after <= 60 float32 steps,
     # each rounding by <= ulp(3.3) / 2 = 1.2e-7: <= 7e-6.
     assert np.allclose(np.asarray(path)[0], [0.0, 0.0, 1.8], atol=1e-5)
-    vertical = ("up", "down")
-    idx, path = choose_maneuver(depth, K, state, pcfg=cfg, allowed=vertical)
+    vertical = dataclasses.replace(spec, allowed=("up", "down"))
+    idx, path = S.start_maneuver(state, depth, K, vertical)
     assert P.EMERGENCY_NAMES[int(idx)] == "up"  # down would end below 0.8 m
     np.testing.assert_allclose(np.asarray(path)[-1], [0.0, 0.0, 3.3], atol=1e-5)
     with pytest.raises(ValueError, match="maneuvers"):
         sim.ClosedLoopConfig(maneuvers=("sideways",))
+    with pytest.raises(ValueError, match="maneuver_choice"):
+        sim.ClosedLoopConfig(maneuver_choice="random")
 
 
 # ----------------------------------------------------------------------------- emergency
@@ -176,7 +182,7 @@ def test_emergency_maneuver_starts_above_the_threshold_and_lasts_3_s():
     def score_fn(frame):
         return scores.get(frame.index, 0.1)
 
-    cfg = CFG.replace(threshold=0.5)
+    cfg = CFG.replace(threshold=0.5, maneuvers=("up",))  # the choice: tests/test_flight_step.py
     n = 10 + em + 15
     rec = sim.fly_closed_loop(
         _world(), cfg, "vo+introspection", perception=sim.ExactDepth(), score_fn=score_fn,
@@ -187,10 +193,18 @@ def test_emergency_maneuver_starts_above_the_threshold_and_lasts_3_s():
     assert (mode[10 : 10 + em] == sim.EMERGENCY).all()
     assert (mode[10 + em :] == sim.DELIBERATIVE).all()
     assert [(a["frame"], a["acted"]) for a in rec.alerts] == [(10, True)]
-    assert rec.alerts[0]["maneuver"] == "up"  # an empty map: the first in the tie order
+    assert rec.alerts[0]["maneuver"] == "up"
     # A pure translation: the yaw is held, the vehicle brakes and moves in the image plane.
     np.testing.assert_allclose(rec.yaw[10 : 10 + em + 1], rec.yaw[10], atol=1e-6)  # rounding
     v = np.diff(rec.position, axis=0) * fps
+    # Braking first: the speed falls by max_accel / fps = 0.15 m/s a frame to rest (float32
+    # positions of ~1-10 m differenced at 20 fps: ~1e-5 m/s of rounding).
+    speed = np.linalg.norm(v[10:], axis=-1)
+    a_dt = CFG.planner.control.max_accel / fps
+    k = int(np.floor(speed[0] / a_dt)) + 1  # frames still moving after the first brake step
+    assert 2 <= k <= 11  # from cruise (1.5 m/s): 10
+    np.testing.assert_allclose(np.diff(speed[:k]), -a_dt, atol=1e-3)
+    assert speed[k] < 1e-3
     late = v[10 + 2 * em // 3 : 10 + em - 1]  # after braking and the return to the line
     fwd = np.array([np.cos(rec.yaw[10]), np.sin(rec.yaw[10]), 0.0])
     assert np.abs(late @ fwd).max() < 0.1
@@ -320,7 +334,9 @@ def test_fly_script_runs_end_to_end_and_resumes(tmp_path):
     assert len(rows) == 6 and summary["flown_this_run"] == 6
     assert {r["condition"] for r in rows} == set(sim.CONDITIONS)
     for r in rows:
-        assert r["frames"] == CFG.num_frames and r["distance_m"] > 0.5
+        # A maneuver brakes to rest and translates at 0.5 m/s: less distance in 1.5 s.
+        least = 0.1 if r["condition"] == "vo+introspection" else 0.5
+        assert r["frames"] == CFG.num_frames and r["distance_m"] > least
         assert r["distance_per_intervention_m"]["lo"] > 0
     intro = [r for r in rows if r["condition"] == "vo+introspection"]
     assert sum(r["emergency_maneuvers"] for r in intro) >= 1

@@ -198,7 +198,27 @@ def evaluate_depth(
       ``best`` int32 (), the index of the lowest cost.
     """
     pts, valid = depth_to_obstacles(depth, K, cfg)
-    collides, clear = collision_labels(paths, pts, valid, cfg)
+    return evaluate_points(pts, valid, paths, goal_c, smooth, extra_cost, cfg=cfg)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def evaluate_points(
+    points: ArrayLike,
+    valid: ArrayLike,
+    paths: ArrayLike,
+    goal_c: ArrayLike,
+    smooth: ArrayLike,
+    extra_cost: ArrayLike | None = None,
+    unseen: ArrayLike | None = None,
+    *,
+    cfg: CollisionConfig = CollisionConfig(),
+) -> dict[str, jax.Array]:
+    """:func:`evaluate_depth` against camera-frame obstacle points (P, 3) with mask (P,) (the
+    planner's memory, :mod:`introspect_jax.planning.memory`), and optionally bool (T, S)
+    ``unseen`` path samples, which count as a collision (unknown space occupied)."""
+    collides, clear = collision_labels(paths, points, valid, cfg)
+    if unseen is not None:
+        collides = collides | jnp.any(jnp.asarray(unseen, bool), axis=-1)
     paths = jnp.asarray(paths, jnp.float32)
     end = paths[:, -1]
     g = jnp.asarray(goal_c, jnp.float32)

@@ -213,3 +213,81 @@ def choose_emergency(
             )
         score = jnp.where(jnp.asarray([n in allowed for n in EMERGENCY_NAMES]), score, -jnp.inf)
     return jnp.argmax(score).astype(jnp.int32)  # first maximum: the documented tie order
+
+
+def brake_step(state: MAVState, dt: float, cfg: ControlConfig = ControlConfig()) -> MAVState:
+    """One braking step: the velocity towards zero at most ``max_accel`` (reaching zero when it
+    can within the step), yaw held; semi-implicit Euler as :func:`control_step`."""
+    p, v, yaw = state
+    speed = jnp.linalg.norm(v)
+    dv = jnp.minimum(cfg.max_accel * dt, speed)
+    v = v - v / jnp.maximum(speed, 1e-9) * dv
+    return MAVState(p + v * dt, v, yaw)
+
+
+def stopping_point(state: MAVState, dt: float, cfg: ControlConfig = ControlConfig()) -> jax.Array:
+    """Where :func:`brake_step`, repeated, brings the vehicle to rest: float32 (3,) world.
+
+    With ``s = |v|`` and ``a dt`` the speed shed per step, the vehicle moves ``dt (s - k a dt)``
+    in the k-th of the ``n = floor(s / (a dt))`` full steps and stops in the next."""
+    p, v, _ = state
+    s = jnp.linalg.norm(v)
+    adt = cfg.max_accel * dt
+    n = jnp.floor(s / adt)
+    dist = dt * (n * s - adt * n * (n + 1) / 2)
+    return p + v / jnp.maximum(s, 1e-9) * dist
+
+
+def emergency_paths_world(
+    origin: ArrayLike, yaw: ArrayLike, cfg: ControlConfig = ControlConfig(), samples: int = 16
+) -> jax.Array:
+    """The 8 maneuver paths from ``origin`` (3,) in the world frame of a camera at ``yaw``:
+    float32 (8, samples, 3)."""
+    paths_c = jnp.asarray(emergency_paths(cfg, samples), jnp.float32)
+    R = camera_rotation(yaw)
+    out = jnp.einsum("ij,...j->...i", R, paths_c, precision="highest")
+    return out + jnp.asarray(origin, jnp.float32)[None, None]
+
+
+def choose_emergency_cloud(
+    paths_w: ArrayLike,
+    points_w: ArrayLike,
+    valid: ArrayLike,
+    seen_mask: ArrayLike,
+    cfg: ControlConfig = ControlConfig(),
+    allowed: tuple[str, ...] | None = None,
+) -> jax.Array:
+    """Index into ``EMERGENCY_NAMES`` by clearance in the planner's memory, unseen space
+    occupied: a maneuver path's *free length* is the smaller of its clearance to the memory's
+    points and the path length to its first sample in unseen space (``inf`` when all seen);
+    the maneuver with the largest free length wins, among those that keep the altitude within
+    [min_altitude, max_altitude] (the others rank below, as in :func:`choose_emergency`); ties
+    go to the tie order.
+
+    Args:
+      paths_w: float (8, S, 3) the maneuvers from the stopping point
+        (:func:`emergency_paths_world`); points_w: float (P, 3) the memory's world points;
+        valid: bool (P,); seen_mask: bool (8, S) samples in seen space
+        (:func:`~introspect_jax.planning.memory.seen`).
+      allowed: the names the choice is restricted to; None: all 8.
+    """
+    from introspect_jax.planning.collision import clearance
+
+    paths_w = jnp.asarray(paths_w, jnp.float32)
+    clear = jnp.minimum(clearance(paths_w, points_w, valid), 1e3)
+    step = jnp.linalg.norm(paths_w[:, 1:] - paths_w[:, :-1], axis=-1)
+    arc = jnp.concatenate([jnp.zeros((8, 1), jnp.float32), jnp.cumsum(step, -1)], -1)
+    unseen = ~jnp.asarray(seen_mask, bool)
+    first = jnp.min(jnp.where(unseen, arc, 1e3), -1)
+    free = jnp.minimum(clear, first)
+    end_alt = paths_w[:, -1, 2]
+    ok = (end_alt >= cfg.min_altitude) & (end_alt <= cfg.max_altitude)
+    score = jnp.where(ok, free, -1.0 + free * 1e-3)
+    if allowed is not None:
+        bad = [n for n in allowed if n not in EMERGENCY_NAMES]
+        if bad or not allowed:
+            raise ValueError(
+                f"choose_emergency_cloud: allowed {allowed!r}; choose from {EMERGENCY_NAMES}"
+            )
+        score = jnp.where(jnp.asarray([n in allowed for n in EMERGENCY_NAMES]), score, -jnp.inf)
+    return jnp.argmax(score).astype(jnp.int32)

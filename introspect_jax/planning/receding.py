@@ -21,7 +21,12 @@ import numpy as np
 import tqdm
 
 from introspect_jax.configs import Config
-from introspect_jax.planning.collision import CollisionConfig, evaluate_depth, smoothness
+from introspect_jax.planning.collision import (
+    CollisionConfig,
+    evaluate_depth,
+    evaluate_points,
+    smoothness,
+)
 from introspect_jax.planning.control import (
     ControlConfig,
     MAVState,
@@ -30,6 +35,7 @@ from introspect_jax.planning.control import (
     control_step,
 )
 from introspect_jax.planning.library import LibraryConfig, trajectory_library
+from introspect_jax.planning.memory import Cloud, MemoryConfig, cloud_in_camera, seen
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,6 +83,14 @@ def plan(
       dict: ``collides`` bool (T,), ``clearance`` (T,), ``cost`` (T,), ``best`` int32,
       ``path_w`` float32 (S, 3) the chosen trajectory in the world frame.
     """
+    goal_c, extra = _path_terms(state, lib, altitude, cfg)
+    res = evaluate_depth(depth, K, lib.paths, goal_c, lib.smooth, extra, cfg=cfg.collision)
+    res["path_w"] = body_to_world(lib.paths[res["best"]], state)
+    return res
+
+
+def _path_terms(state: MAVState, lib: Library, altitude, cfg: PlannerConfig):
+    """The goal direction in the camera frame (3,) and the altitude costs (T,) of the paths."""
     R = camera_rotation(state.yaw)
     goal_w = jnp.stack([jnp.cos(cfg.goal_yaw), jnp.sin(cfg.goal_yaw), 0.0])
     goal_c = R.T @ goal_w
@@ -86,8 +100,58 @@ def plan(
     extra = cfg.w_altitude * out_of_range.astype(jnp.float32)
     if altitude is not None and cfg.w_hold:
         extra = extra + cfg.w_hold * jnp.mean(jnp.abs(alt - altitude), axis=-1)
-    res = evaluate_depth(depth, K, lib.paths, goal_c, lib.smooth, extra, cfg=cfg.collision)
-    res["path_w"] = body_to_world(lib.paths[res["best"]], state)
+    return goal_c, extra
+
+
+def camera_pose(state: MAVState) -> jax.Array:
+    """``T_w_c`` float32 (4, 4) of the level forward camera at the vehicle's state."""
+    T = jnp.eye(4, dtype=jnp.float32)
+    T = T.at[:3, :3].set(camera_rotation(state.yaw).astype(jnp.float32))
+    return T.at[:3, 3].set(jnp.asarray(state.position, jnp.float32))
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "memory", "image_size"))
+def plan_memory(
+    cloud: Cloud,
+    K,
+    state: MAVState,
+    lib: Library,
+    altitude=None,
+    *,
+    image_size: tuple[int, int],
+    cfg: PlannerConfig = PlannerConfig(),
+    memory: MemoryConfig = MemoryConfig(),
+):
+    """:func:`plan` against the planner's memory (:mod:`introspect_jax.planning.memory`, the
+    current map already added) instead of one depth map.
+
+    The memory's points within ``collision.max_range`` of the vehicle are the obstacles (beside
+    and behind the camera too), tested on each path's samples after the first (the vehicle
+    itself, shared by all paths); with ``memory.unknown == "occupied"`` a path whose samples
+    leave the space of the remembered views collides.
+    ``image_size`` (width, height) is the maps' size. Returns :func:`plan`'s dict, with
+    ``unseen`` bool (T,): the paths that enter unseen space.
+    """
+    goal_c, extra = _path_terms(state, lib, altitude, cfg)
+    pts, valid = cloud_in_camera(cloud, camera_pose(state))
+    valid = valid & (jnp.sum(pts**2, -1) <= cfg.collision.max_range**2)
+    samples_w = body_to_world(lib.paths, state)
+    # Every path starts at the vehicle: its first sample says nothing about which path to take
+    # (a point within the margin of the vehicle would make all of them collide), so collisions,
+    # clearance and unseen space are judged on the samples after it.
+    unseen = ~seen(cloud, samples_w[:, 1:], K, image_size, cfg.collision.max_range)
+    res = evaluate_points(
+        pts,
+        valid,
+        lib.paths[:, 1:],
+        goal_c,
+        lib.smooth,
+        extra,
+        unseen if memory.unknown == "occupied" else None,
+        cfg=cfg.collision,
+    )
+    res["path_w"] = samples_w[res["best"]]
+    res["unseen"] = jnp.any(unseen, axis=-1)
     return res
 
 

@@ -55,7 +55,12 @@ from introspect_jax.sim.flight import (
     fly_closed_loop,
     make_world,
 )
-from introspect_jax.sim.intervals import bootstrap_interval, distance_per_intervention
+from introspect_jax.sim.intervals import (
+    bootstrap_interval,
+    distance_per_intervention,
+    failure_sites,
+    paired_ratio,
+)
 from introspect_jax.sim.records import flight_name, read_flight, read_flights, write_flight
 from introspect_jax.world.forest import FOREST_PRESETS
 from introspect_jax.world.render import RenderConfig
@@ -73,6 +78,7 @@ class FlyConfig(Config):
         "workers": ">= 0",
         "confidence": "(0, 1)",
         "bootstrap": ">= 1",
+        "site_radius_m": ">= 0",
     }
 
     # One flight's loop (camera, perception, planner, pilot).
@@ -98,6 +104,9 @@ class FlyConfig(Config):
     # Interval level and bootstrap resamples.
     confidence: float = 0.95
     bootstrap: int = 2000
+    # Interventions of a flight chained within this distance are one failure site, metres
+    # (a trap met again after the pilot's reset; the reset goes back 1.5 m, more on repeats).
+    site_radius_m: float = 3.0
 
     def __post_init__(self):
         bad = [c for c in self.conditions if c not in CONDITIONS]
@@ -115,9 +124,24 @@ class FlyConfig(Config):
 Config = FlyConfig
 
 
+# Seeds of the flight forests: validation flights (every choice of the loop: threshold,
+# maneuvers, memory) from VALIDATION_SEED on, test flights from 0. Flight forests are drawn from
+# SeedSequence([seed, crc32(density)]) (make_world), the introspection dataset's from
+# SeedSequence(seed).spawn (world.simulate): no flight forest is a training forest.
+VALIDATION_SEED = 1000
+EXTRA_PRESETS = ("validation", "eval")
+
+
 def preset(name: str) -> FlyConfig:
-    """``smoke`` (a test's seconds), ``demo`` (about 20 minutes on a 2-core CPU), ``paper``."""
-    check_preset(name)
+    """``smoke`` (a test's seconds), ``demo`` (about 20 minutes on a 2-core CPU), ``validation``
+    (the flights every choice of the loop is made on: 4 seeds from :data:`VALIDATION_SEED` x
+    40 s per density and arm), ``eval`` (the test protocol: 12 seeds x 60 s per density and arm,
+    seeds 0-11, disjoint from the validation seeds), ``paper``."""
+    check_preset(name, EXTRA_PRESETS)
+    if name == "validation":
+        return FlyConfig(loop=ClosedLoopConfig(duration_s=40.0), seeds=4, base_seed=VALIDATION_SEED)
+    if name == "eval":
+        return FlyConfig(loop=ClosedLoopConfig(duration_s=60.0), seeds=12, base_seed=0)
     if name == "smoke":
         loop = ClosedLoopConfig(
             image_size=(64, 48),
@@ -385,6 +409,7 @@ def summarise(cfg: FlyConfig, root: str | os.PathLike) -> dict[str, Any]:
             resamples=cfg.bootstrap,
         )
         ints = [i for f in flights for i in f["interventions"]]
+        sites = sum(_sites(f, cfg.site_radius_m) for f in flights)
         kinds: dict[str, int] = {}
         for i in ints:
             kinds[i["kind"]] = kinds.get(i["kind"], 0) + 1
@@ -403,6 +428,8 @@ def summarise(cfg: FlyConfig, root: str | os.PathLike) -> dict[str, Any]:
                 "interventions": N,
                 "distance_per_intervention_m": dpi,
                 "bootstrap_interval_m": [blo, bhi],
+                "failure_sites": sites,
+                "distance_per_failure_site_m": round(D / sites, 2) if sites else None,
                 "alert_onsets": onsets,
                 "alerts_per_100m": round(100.0 * onsets / D, 2) if D > 0 and scored else None,
                 "alert_frame_fraction": round(sum(x["alert_frames"] for x in s) / scored, 4)
@@ -450,11 +477,59 @@ def summarise(cfg: FlyConfig, root: str | os.PathLike) -> dict[str, Any]:
         )
     return {
         "interval": f"{cfg.confidence:.0%} exact Poisson (Garwood) on the intervention count; "
-        "bootstrap over flights beside it",
+        "bootstrap over flights (seeds) beside it",
         "conditions": rows,
+        "paired": _paired(cfg, root),
         "threshold": cfg.loop.threshold,
         "introspection_run": cfg.introspection_run,
     }
+
+
+def _sites(flight: dict, radius_m: float) -> int:
+    return failure_sites([i["position"] for i in flight["interventions"]], radius_m)
+
+
+PAIRS = (("vo+introspection", "vo"), ("exact", "vo"), ("exact", "vo+introspection"))
+
+
+def _paired(cfg: FlyConfig, root: Path) -> list[dict[str, Any]]:
+    """Per density and pair of arms (A, B) flown on the same seeds: the ratio of A's distance
+    per intervention to B's with a bootstrap over the seeds
+    (:func:`~introspect_jax.sim.intervals.paired_ratio`), and per seed both arms' distance,
+    interventions and failure sites."""
+    flights = _flights(cfg, root)
+    out = []
+    for dens in cfg.densities:
+        for a, b in PAIRS:
+            fa = {f["identity"]["seed"]: f for f in flights.get((dens, a), [])}
+            fb = {f["identity"]["seed"]: f for f in flights.get((dens, b), [])}
+            seeds = sorted(set(fa) & set(fb))
+            if not seeds:
+                continue
+            col = lambda fs, k, seeds=seeds: [fs[s]["summary"][k] for s in seeds]  # noqa: E731
+            r = paired_ratio(
+                col(fa, "distance_m"), col(fa, "interventions"),
+                col(fb, "distance_m"), col(fb, "interventions"),
+                confidence=cfg.confidence, resamples=cfg.bootstrap,
+            )  # fmt: skip
+            per_seed = [
+                {
+                    "seed": s,
+                    a: [
+                        fa[s]["summary"]["distance_m"],
+                        fa[s]["summary"]["interventions"],
+                        _sites(fa[s], cfg.site_radius_m),
+                    ],
+                    b: [
+                        fb[s]["summary"]["distance_m"],
+                        fb[s]["summary"]["interventions"],
+                        _sites(fb[s], cfg.site_radius_m),
+                    ],
+                }  # fmt: skip
+                for s in seeds
+            ]
+            out.append({"density": dens, "a": a, "b": b, "ratio": r, "per_seed": per_seed})
+    return out
 
 
 def _fmt(x: float | None) -> str:
@@ -468,10 +543,11 @@ def _fmt3(x: float | None) -> str:
 def table(summary: dict[str, Any]) -> str:
     """A markdown table of ``flights.json``."""
     head = (
-        "| density | condition | flights | distance (m) | interventions | m / intervention "
-        "(95% Poisson) | bootstrap | alerts / 100 m | time in emergency | interventions "
-        "alerted in the 2 s before (chance) | score AUROC, 2 s before interventions |\n"
-        "|---|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|\n"
+        "| density | condition | flights | distance (m) | interventions | failure sites | "
+        "m / intervention (95% Poisson) | bootstrap over seeds | alerts / 100 m | "
+        "time in emergency | interventions alerted in the 2 s before (chance) | "
+        "score AUROC, 2 s before interventions |\n"
+        "|---|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|--:|\n"
     )
     lines = []
     for r in summary["conditions"]:
@@ -484,13 +560,27 @@ def table(summary: dict[str, Any]) -> str:
         )
         lines.append(
             f"| {r['density']} | {r['condition']} | {r['flights']} | {r['distance_m']:.1f} | "
-            f"{r['interventions']} | {est} [{_fmt(d['lo'])}, {_fmt(d['hi'])}] | "
+            f"{r['interventions']} | {r.get('failure_sites', '-')} | "
+            f"{est} [{_fmt(d['lo'])}, {_fmt(d['hi'])}] | "
             f"[{_fmt(b[0])}, {_fmt(b[1])}] | "
             f"{'-' if r['alerts_per_100m'] is None else r['alerts_per_100m']} | "
             f"{100 * r['emergency_time_fraction']:.0f} % | "
             f"{alerted} | {_fmt3(r['score_auroc_before_intervention'])} |"
         )
-    return head + "\n".join(lines)
+    out = head + "\n".join(lines)
+    pairs = summary.get("paired") or []
+    if pairs:
+        out += (
+            "\n\n| density | A / B | seeds | ratio of m / intervention | 95 % bootstrap "
+            "over seeds |\n|---|---|--:|--:|--:|\n"
+        )
+        for p in pairs:
+            r = p["ratio"]
+            out += (
+                f"| {p['density']} | {p['a']} / {p['b']} | {r['pairs']} | {_fmt3(r['estimate'])}"
+                f" | [{_fmt3(r['lo'])}, {_fmt3(r['hi']) if r['hi'] is not None else 'inf'}] |\n"
+            )
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

@@ -10,10 +10,22 @@ from introspect_jax.sim.flight import (
     FlightRecord,
     World,
     fly_closed_loop,
+    fly_flights,
     make_world,
+    step_spec,
 )
 from introspect_jax.sim.hazard import OBSTACLE_KINDS, Obstacles, safe_reset
 from introspect_jax.sim.perception import ExactDepth, IncrementalVO, MapSource
+from introspect_jax.sim.pilot import Intervention, Pilot
+from introspect_jax.sim.recorder import FlightRecorder
+from introspect_jax.sim.step import (
+    FlightInputs,
+    FlightState,
+    StepSpec,
+    flight_step,
+    flight_step_batch,
+    flight_step_jit,
+)
 
 __all__ = [
     "CONDITIONS",
@@ -23,13 +35,24 @@ __all__ = [
     "ClosedLoopConfig",
     "ExactDepth",
     "FlightCamera",
+    "FlightInputs",
     "FlightRecord",
+    "FlightRecorder",
+    "FlightState",
     "Frame",
     "IncrementalVO",
+    "Intervention",
     "MapSource",
     "Obstacles",
+    "Pilot",
+    "StepSpec",
     "World",
+    "flight_step",
+    "flight_step_batch",
+    "flight_step_jit",
     "fly_closed_loop",
+    "fly_flights",
     "make_world",
     "safe_reset",
+    "step_spec",
 ]

@@ -1,53 +1,50 @@
 """Closed-loop flight through the simulated forest, with and without introspection (§IV-D, §V-C).
 
 At every camera frame (``fps``, 20 by default, like the dataset the introspection model was
-trained on), :func:`fly_closed_loop` runs:
+trained on) the host driver :func:`fly_flights` (one flight: :func:`fly_closed_loop`) runs, for
+each flight of a batch in lockstep:
 
 1. **render** the forest at the vehicle's actual pose with the camera effects
    (:class:`~introspect_jax.sim.camera.FlightCamera`: auto-exposure carried frame to frame,
    motion blur from the vehicle's motion, noise, 8-bit images);
-2. **perception**: the map the planner sees (:mod:`introspect_jax.sim.perception`): the
-   incremental direct VO's semi-dense map (conditions ``"vo"`` and ``"vo+introspection"``) or
-   the exact rendered depth (``"exact"``, the upper bound);
+2. **perception**: the map of the frame (:mod:`introspect_jax.sim.perception`): the incremental
+   direct VO's semi-dense map (conditions ``"vo"`` and ``"vo+introspection"``) or the exact
+   rendered depth (``"exact"``, the upper bound);
 3. **introspection** (when an introspector is given): its failure score of the frame
    (:class:`~introspect_jax.introspection.online.Introspector`, one jitted call: TV-L1 flow,
-   two-stack network, hinge regressor). In ``"vo+introspection"`` a score above the threshold
-   (the run's, 0.5) while planning deliberatively starts an **emergency maneuver**: the paper's
-   pure translation in the image plane (no rotation, no forward motion), chosen among the 8
-   :data:`~introspect_jax.planning.control.EMERGENCY_NAMES` by clearance in the *current map*
-   (:func:`~introspect_jax.planning.control.choose_emergency`), flown at 0.5 m/s for N = 3 s
-   (``emergency_duration * fps`` frames, yaw held) by the same pure pursuit + PD controller;
-   alerts during it are logged but do not extend it; then deliberative planning resumes, and
-   alerts start maneuvers again once the introspector's flow stack (L frames) no longer holds
-   the maneuver's own sideways motion (``rearm_frames``; measured: without it, a maneuver's
-   motion raised the score above 0.5 in 40 % of its frames, against 0 % in deliberative
-   flight, so maneuvers chained); likewise for the first L frames after the introspector's
-   (re)start (its flow stack is zeros at frame 0, and frame 0 scored 0.63 in a test flight).
-   In ``"vo"`` the introspector, when
-   given, only scores (passively: the same vehicle, nothing acts on the score), so one can see
-   whether its alerts precede the failures;
-4. **planning**: receding horizon over the 78-trajectory library on the map, every frame
-   (:func:`~introspect_jax.planning.receding.plan`, with its altitude-hold cost towards
-   ``altitude_m``);
-5. **control**: one pure pursuit + PD step (:func:`~introspect_jax.planning.control.control_step`)
-   of the point-mass vehicle model (1.5 m/s cruise, acceleration and yaw-rate limits);
-6. **safety pilot** (:mod:`introspect_jax.sim.hazard`): if, with its new velocity, the vehicle
-   would touch a trunk, crown, bush or the ground within ``ttc_s`` (0.5 s), the pilot
-   intervenes: the intervention is counted, the vehicle is put back on a safe state (flown back
-   along the path it came by, ``reset_back_m`` or more, to a point ``reset_clearance_m`` clear,
-   turned towards free space near the goal direction, hovering; an intervention within
-   ``reset_repeat_m`` of the previous one goes back one more ``reset_back_m`` each time, as a
-   pilot would rather than hand back the same state: the loop is deterministic, so the same
-   reset would replay the same failure), the perception restarts there (the VO
-   from that frame's stereo depth) and the introspector forgets its flow history; the flight
-   goes on.
+   two-stack network, hinge regressor); in ``"vo"`` it scores passively (nothing acts on it);
+4. **the flight step** (:func:`~introspect_jax.sim.step.flight_step`, pure, jitted, vmapped over
+   the batch): the map enters the planner's memory (a bounded local point cloud in the world
+   frame, :mod:`introspect_jax.planning.memory`, ``memory``), the trigger turns the score
+   into alerts, an armed alert in deliberative flight (``"vo+introspection"``) starts an
+   **emergency maneuver** (brake to rest, then one of the paper's 8 image-plane translations
+   at 0.5 m/s, for N = 3 s in all, yaw held; chosen by ``maneuver_choice``: ``"cloud"``, free
+   length in the memory with unseen space occupied, or ``"map"``, the paper's plain rule on the
+   current map), otherwise the receding-horizon planner picks one of the 78 library paths
+   against the memory (with its altitude-hold cost towards ``altitude_m``), and one pure
+   pursuit + PD step of the point-mass vehicle flies it (1.5 m/s cruise, acceleration and
+   yaw-rate limits). Alerts wait ``rearm_frames`` after a maneuver and after the
+   introspector's (re)start before acting again (the flow stack still holds the maneuver's own
+   sideways motion, or is zeros: measured without it, a maneuver's motion raised the score
+   above 0.5 in 40 % of its frames, so maneuvers chained);
+5. **safety pilot** (:class:`~introspect_jax.sim.pilot.Pilot`, the true geometry): if, with its
+   new velocity, the vehicle would touch a trunk, crown, bush or the ground within ``ttc_s``
+   (0.5 s), the pilot intervenes, counts it, and hands the vehicle back hovering on a safe
+   state behind (:mod:`introspect_jax.sim.pilot`); the perception restarts there (the VO from
+   that frame's stereo depth), the planner's memory is cleared and the introspector forgets
+   its flow history; the flight goes on.
+6. **record** (:class:`~introspect_jax.sim.recorder.FlightRecorder`): per-frame logs, alert
+   onsets, interventions with the seconds before them, frame strips.
 
-The vehicle's pose used by the planner and controller is the true one (the paper's MAV has a
-separate downward-looking camera for its pose); the VO's own pose estimate only carries its map,
-so a VO failure corrupts the map the planner sees, as on the real system.
+Nothing but the pilot's reset refreshes a map by stereo (not a maneuver, not an alert).
+
+The vehicle's pose used by the planner, its memory and the controller is the true one (the
+paper's MAV has a separate downward-looking camera for its pose); the VO's own pose estimate
+only carries its map, so a VO failure corrupts the map the planner sees, as on the real system.
 
 Everything is deterministic for a seed: the forest, the noise, and every computation (no
-randomness but the seeded noise; XLA on CPU is deterministic).
+randomness but the seeded noise; XLA on CPU is deterministic). A batch of flights equals the
+same flights flown one by one (tested).
 
 Distance flown is the path length of the autonomous flight (deliberative and emergency; the
 pilot's reset moves are not counted).
@@ -55,13 +52,11 @@ pilot's reset moves are not counted).
 
 from __future__ import annotations
 
-import collections
 import dataclasses
-import functools
 import time
 import zlib
-from collections.abc import Callable
-from typing import Any, ClassVar, NamedTuple
+from collections.abc import Callable, Sequence
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -70,20 +65,22 @@ import tqdm
 
 from introspect_jax.configs import Config
 from introspect_jax.data.stereo import StereoConfig
-from introspect_jax.planning.collision import depth_to_obstacles
-from introspect_jax.planning.control import (
-    EMERGENCY_NAMES,
-    ControlConfig,
-    MAVState,
-    body_to_world,
-    choose_emergency,
-    control_step,
-    emergency_paths,
-)
-from introspect_jax.planning.receding import PlannerConfig, load_library, plan
+from introspect_jax.planning.control import EMERGENCY_NAMES, MAVState
+from introspect_jax.planning.memory import MemoryConfig
+from introspect_jax.planning.receding import PlannerConfig, load_library
 from introspect_jax.sim.camera import FlightCamera, Frame
-from introspect_jax.sim.hazard import Obstacles, safe_reset
+from introspect_jax.sim.hazard import Obstacles
 from introspect_jax.sim.perception import ExactDepth, IncrementalVO, MapSource
+from introspect_jax.sim.pilot import Pilot
+from introspect_jax.sim.recorder import DELIBERATIVE, EMERGENCY, FlightRecord, FlightRecorder
+from introspect_jax.sim.step import (
+    MANEUVER_CHOICES,
+    FlightInputs,
+    StepSpec,
+    flight_step_batch,
+    initial_state,
+    reset_state,
+)
 from introspect_jax.vo.pipeline import VOConfig
 from introspect_jax.world.effects import EffectsConfig
 from introspect_jax.world.forest import (
@@ -95,8 +92,9 @@ from introspect_jax.world.forest import (
 )
 from introspect_jax.world.render import RenderConfig
 
+__all__ = ["DELIBERATIVE", "EMERGENCY", "FlightRecord"]
+
 CONDITIONS = ("vo", "vo+introspection", "exact")
-DELIBERATIVE, EMERGENCY = 0, 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -150,6 +148,13 @@ class ClosedLoopConfig(Config):
     # The emergency maneuvers the vehicle may choose from (subset of EMERGENCY_NAMES; the
     # paper's design: all 8 directions of the image plane).
     maneuvers: tuple[str, ...] = EMERGENCY_NAMES
+    # How a maneuver is chosen: "cloud" (free length in the planner's memory, unseen space
+    # occupied) or "map" (the paper's plain rule: clearance in the current map, unknown free).
+    maneuver_choice: str = "cloud"
+    # Maneuvers brake to rest first (their paths start where the vehicle stops).
+    brake: bool = True
+    # The planner's memory: a bounded local point cloud (enabled=False: the current map only).
+    memory: MemoryConfig = MemoryConfig()
     # Frames after a maneuver, and after the introspector's (re)start, during which alerts do
     # not start a maneuver (they are logged): the flow stack still holds the maneuver's own
     # motion, or is not yet filled (zeros at frame 0). None: the introspector's flow length L
@@ -193,6 +198,11 @@ class ClosedLoopConfig(Config):
             raise ValueError("ClosedLoopConfig.strip_offsets must be non-empty and increasing")
         if self.threshold is not None and not np.isfinite(self.threshold):
             raise ValueError("ClosedLoopConfig.threshold must be finite or None")
+        if self.maneuver_choice not in MANEUVER_CHOICES:
+            raise ValueError(
+                f"ClosedLoopConfig.maneuver_choice must be one of {MANEUVER_CHOICES}, "
+                f"got {self.maneuver_choice!r}"
+            )
         bad = [m for m in self.maneuvers if m not in EMERGENCY_NAMES]
         if bad or not self.maneuvers:
             raise ValueError(
@@ -240,27 +250,6 @@ def make_world(forest: str | ForestConfig, seed: int, cfg: ClosedLoopConfig) -> 
     return World(world, fcfg, start, 0.0, 0.0, name, int(seed))
 
 
-# ---------------------------------------------------------------------------------------------
-# Jitted pieces (compiled once per configuration).
-
-
-@functools.lru_cache(maxsize=16)
-def _controller(dt: float, ccfg: ControlConfig):
-    return jax.jit(functools.partial(control_step, dt=dt, cfg=ccfg))
-
-
-@functools.partial(jax.jit, static_argnames=("pcfg", "allowed"))
-def choose_maneuver(depth, K, state: MAVState, *, pcfg: PlannerConfig, allowed: tuple[str, ...]):
-    """The emergency maneuver from the current map: ``(index into EMERGENCY_NAMES, its world
-    path float32 (S, 3))``, by :func:`~introspect_jax.planning.control.choose_emergency` on the
-    map's obstacle points (``depth_to_obstacles``) among the ``allowed`` ones."""
-    pts, valid = depth_to_obstacles(depth, K, pcfg.collision)
-    c = pcfg.control
-    allowed = None if set(allowed) == set(EMERGENCY_NAMES) else allowed
-    idx = choose_emergency(pts, valid, state.position[2], c, allowed)
-    return idx, body_to_world(jnp.asarray(emergency_paths(c), jnp.float32)[idx], state)
-
-
 def _pose(position: np.ndarray, yaw: float) -> np.ndarray:
     """``T_w_c`` float64 (4, 4) of the level camera at ``yaw`` (columns: right, down, forward)."""
     c, s = np.cos(yaw), np.sin(yaw)
@@ -274,134 +263,257 @@ def _wrap(a: float) -> float:
     return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
-# ---------------------------------------------------------------------------------------------
-# The record of a flight.
+def step_spec(cfg: ClosedLoopConfig, condition: str, goal_yaw: float) -> StepSpec:
+    """The :class:`~introspect_jax.sim.step.StepSpec` a flight of ``cfg`` in ``condition``
+    compiles its step for."""
+    pcfg = cfg.planner.replace(goal_yaw=float(goal_yaw))
+    return StepSpec(
+        planner=pcfg,
+        memory=cfg.memory,
+        image_size=tuple(cfg.image_size),
+        dt=1.0 / cfg.fps,
+        act=condition == "vo+introspection",
+        em_frames=max(1, int(round(pcfg.control.emergency_duration * cfg.fps))),
+        maneuver_choice=cfg.maneuver_choice,
+        brake=cfg.brake,
+        allowed=tuple(cfg.maneuvers),
+        altitude=float(cfg.altitude_m),
+    )
 
 
-@dataclasses.dataclass
-class FlightRecord:
-    """What a flight did. Per-frame arrays have N = frames entries (frame t's values at the time
-    the frame was taken, before its control step).
+class _Flight:
+    """The host side of one flight of a batch: camera, perception, introspector, pilot,
+    recorder, and the vehicle's host copy (position, velocity, yaw, yaw rate)."""
 
-    Attributes:
-      condition: one of :data:`CONDITIONS` (or the map source's name).
-      fps: frames per second.
-      threshold: the alert threshold (NaN without scores).
-      distance_m: autonomous path length, metres; ``emergency_distance_m`` the part flown in
-        emergency maneuvers.
-      position: float64 (N, 3) metres; yaw float64 (N,) rad; mode int8 (N,)
-        (:data:`DELIBERATIVE` / :data:`EMERGENCY`); score float32 (N,) (NaN without scores);
-        best int16 (N,) the chosen library path (-1 in emergency); converged bool (N,) VO
-        tracking; map_fraction float32 (N,) pixels with a depth in the map; overexposed float32
-        (N,) fraction of saturated pixels; clearance float32 (N,) true clearance, metres.
-      interventions: one dict per intervention (frame, position, obstacle kind, time to
-        contact, mode, and the diagnostics of :func:`_diagnostics`), with ``reset_to``.
-      alerts: one dict per alert onset (a frame above the threshold after one below it, or the
-        first alerting frame after a maneuver), ``acted`` when it started a maneuver.
-      strips: ``{"alert": [...], "intervention": [...]}``, each a dict with ``frames`` uint8
-        (k, H, W, 3), ``indices`` (k,), ``scores`` (k,), ``frame`` (the event's frame).
-      seconds: wall-clock time of the flight.
-      lead_s: the window of "alerted before an intervention", seconds.
-      stage_seconds: wall-clock seconds spent per stage over the flight: ``render`` (frame and
-        effects, and the right view when stereo is needed), ``perception``, ``introspection``,
-        ``planning`` (planner or maneuver choice, control step), ``pilot``.
+    def __init__(self, world: World, cfg: ClosedLoopConfig, condition: str, introspector,
+                 score_fn, perception, seed, n: int):  # fmt: skip
+        self.world = world
+        self.introspector = None if condition == "exact" else introspector
+        self.score_fn = score_fn
+        self.scoring = score_fn is not None or self.introspector is not None
+        if condition == "vo+introspection" and not self.scoring:
+            raise ValueError(
+                'fly_closed_loop: "vo+introspection" needs an introspector or score_fn'
+            )
+        seed = world.seed if seed is None else int(seed)
+        self.camera = FlightCamera(
+            world.forest,
+            world.forest_cfg,
+            cfg.image_size,
+            render=cfg.render,
+            effects=cfg.effects,
+            stereo=cfg.stereo,
+            seed=seed,
+        )
+        if perception is None:
+            K = self.camera.K
+            perception = (
+                ExactDepth() if condition == "exact" else IncrementalVO(K, cfg.vo, seed=seed)
+            )
+        self.perception = perception
+        intro = self.introspector
+        threshold = cfg.threshold
+        if threshold is None:
+            threshold = float(intro.threshold) if intro is not None else 0.5
+        self.threshold = float(threshold)
+        rearm = cfg.rearm_frames
+        if rearm is None:
+            rearm = int(intro.config.model.flow_length) if intro is not None else 0
+        self.rearm = int(rearm)
+        pcfg = cfg.planner
+        self.pilot = Pilot(
+            Obstacles(world.forest),
+            world.start,
+            cfg,
+            radius=pcfg.collision.vehicle_radius,
+            margin=pcfg.collision.margin,
+            goal_yaw=world.goal_yaw,
+        )
+        self.recorder = FlightRecorder(
+            cfg, n, act=condition == "vo+introspection", threshold=self.threshold
+        )
+        self.p = np.asarray(world.start, np.float64).copy()
+        self.v = np.zeros(3)
+        self.yaw = float(world.start_yaw)
+        self.yaw_rate = 0.0
+        self.restart = True
+        self.since_start = 0
+        self.stage = dict.fromkeys(
+            ("render", "perception", "introspection", "planning", "pilot"), 0.0
+        )
+
+    def sense(self, t: int):
+        """Render, perceive and score frame ``t``: ``(frame, depth, info, score, start)``."""
+        clock, stage = time.perf_counter, self.stage
+        tic = clock()
+        T = _pose(self.p, self.yaw)
+        R = T[:3, :3]
+        frame = self.camera.capture(t, T, R.T @ np.array([0.0, 0.0, self.yaw_rate]), R.T @ self.v)
+
+        def stereo_fn(frame=frame):  # the right view and SGBM count as rendering
+            start = clock()
+            out = self.camera.stereo_depth(frame)
+            spent = clock() - start
+            stage["render"] += spent
+            stage["perception"] -= spent
+            return out
+
+        toc = clock()
+        stage["render"] += toc - tic
+        start = self.restart
+        if start:
+            depth, info = self.perception.start(frame, stereo_fn)
+            if self.introspector is not None:
+                self.introspector.reset()
+            self.restart, self.since_start = False, 0
+        else:
+            depth, info = self.perception.update(frame, stereo_fn)
+            self.since_start += 1
+        tic = clock()
+        stage["perception"] += tic - toc
+        if self.score_fn is not None:
+            score = float(self.score_fn(frame))
+        elif self.introspector is not None:
+            score = float(self.introspector.update(frame.rgb))
+        else:
+            score = float("nan")
+        stage["introspection"] += clock() - tic
+        return frame, np.asarray(depth, np.float32), info, score, start
+
+
+def fly_flights(
+    worlds: Sequence[World],
+    cfg: ClosedLoopConfig,
+    condition: str = "vo",
+    *,
+    introspectors: Sequence | None = None,
+    score_fns: Sequence[Callable[[Frame], float] | None] | None = None,
+    perceptions: Sequence[MapSource | None] | None = None,
+    seeds: Sequence[int | None] | None = None,
+    num_frames: int | None = None,
+    progress: bool = False,
+    desc: str | None = None,
+    position: int | None = None,
+) -> list[FlightRecord]:
+    """Flies B closed-loop flights in lockstep (module docstring), one per world: each frame
+    renders, perceives and scores every flight, then one vmapped
+    :func:`~introspect_jax.sim.step.flight_step` steps them all, then each flight's pilot.
+
+    Args:
+      worlds: the B :class:`World` s (:func:`make_world`).
+      cfg: the :class:`ClosedLoopConfig` (one for all).
+      condition: ``"vo"`` (VO map; an introspector, if given, scores passively),
+        ``"vo+introspection"`` (VO map, emergency maneuvers on alerts) or ``"exact"`` (exact
+        depth; no introspection).
+      introspectors: per flight an :class:`~introspect_jax.introspection.online.Introspector`
+        (reset here; each flight needs its own, they hold a flow history) or None; required
+        for ``"vo+introspection"`` unless a score function is given.
+      score_fns: per flight ``frame -> score`` replacing the introspector (tests, other
+        failure predictors), or None.
+      perceptions: per flight a map source replacing the condition's (e.g. a blind one in
+        tests), or None.
+      seeds: per flight the camera noise stream; None: the world's seed.
+      num_frames: frames to fly; None: ``cfg.num_frames``.
+      progress, desc, position: a tqdm bar over the flights' frames (``position`` for
+        parallel workers).
+
+    Returns:
+      The B :class:`FlightRecord` s, in the order of ``worlds``.
     """
+    if condition not in CONDITIONS:
+        raise ValueError(f"fly_closed_loop: condition {condition!r} not in {CONDITIONS}")
+    b = len(worlds)
+    if b < 1:
+        raise ValueError("fly_flights: no worlds given")
+    n = cfg.num_frames if num_frames is None else int(num_frames)
+    if n < 1:
+        raise ValueError(f"fly_closed_loop: num_frames must be >= 1, got {n}")
+    goal = {float(w.goal_yaw) for w in worlds}
+    if len(goal) != 1:
+        raise ValueError(f"fly_flights: the worlds' goal directions differ ({sorted(goal)})")
 
-    condition: str
-    fps: float
-    threshold: float
-    distance_m: float
-    emergency_distance_m: float
-    position: np.ndarray
-    yaw: np.ndarray
-    mode: np.ndarray
-    score: np.ndarray
-    best: np.ndarray
-    converged: np.ndarray
-    map_fraction: np.ndarray
-    overexposed: np.ndarray
-    clearance: np.ndarray
-    interventions: list[dict]
-    alerts: list[dict]
-    strips: dict[str, list[dict]]
-    seconds: float
-    stage_seconds: dict[str, float] = dataclasses.field(default_factory=dict)
-    lead_s: float = 2.0
+    def per(xs, name):
+        xs = [None] * b if xs is None else list(xs)
+        if len(xs) != b:
+            raise ValueError(f"fly_flights: {name} has {len(xs)} entries for {b} worlds")
+        return xs
 
-    @property
-    def frames(self) -> int:
-        return int(self.position.shape[0])
-
-    def summary(self) -> dict[str, Any]:
-        """JSON-serialisable totals of the flight."""
-        n = self.frames
-        scored = np.isfinite(self.score)
-        alerted = [i for i in self.interventions if i.get("alerted")]
-        # Chance level of "alerted before": the fraction of frames with an alert in the lead_s
-        # up to them (an intervention at a random frame would be "alerted" this often).
-        above = np.where(scored, self.score > self.threshold, False).astype(float)
-        w = max(1, int(round(self.lead_s * self.fps)))
-        window = np.convolve(above, np.ones(w), mode="full")[:n] > 0 if n else above
-        return {
-            "condition": self.condition,
-            "frames": n,
-            "seconds_simulated": n / self.fps,
-            "distance_m": round(self.distance_m, 3),
-            "emergency_distance_m": round(self.emergency_distance_m, 3),
-            "interventions": len(self.interventions),
-            "alert_onsets": len(self.alerts),
-            "alert_frames": int(np.sum(self.score[scored] > self.threshold)) if scored.any() else 0,
-            "scored_frames": int(scored.sum()),
-            "emergency_maneuvers": int(sum(a["acted"] for a in self.alerts)),
-            "emergency_fraction": float(np.mean(self.mode == EMERGENCY)) if n else 0.0,
-            "interventions_alerted": len(alerted),
-            "alert_window_fraction": round(float(np.mean(window)), 4) if scored.any() else None,
-            "vo_lost_frames": int(np.sum(~self.converged)),
-            "mean_map_fraction": float(np.mean(self.map_fraction)) if n else 0.0,
-            "wall_s": round(self.seconds, 2),
-            "ms_per_frame": round(1e3 * self.seconds / max(n, 1), 2),
-            "stage_ms_per_frame": {
-                k: round(1e3 * v / max(n, 1), 2) for k, v in self.stage_seconds.items()
-            },
-        }
-
-    def log(self) -> dict[str, list]:
-        """The per-frame arrays as JSON lists (positions to the millimetre)."""
-        r = lambda a, d: np.round(np.asarray(a, np.float64), d).tolist()
-        score = [None if not np.isfinite(s) else round(float(s), 4) for s in self.score]
-        return {
-            "position": r(self.position, 3),
-            "yaw": r(self.yaw, 4),
-            "mode": self.mode.astype(int).tolist(),
-            "score": score,
-            "best": self.best.astype(int).tolist(),
-            "converged": self.converged.astype(bool).tolist(),
-            "map_fraction": r(self.map_fraction, 4),
-            "overexposed": r(self.overexposed, 4),
-            "clearance": r(self.clearance, 3),
-        }
-
-
-def _diagnostics(rows: list[dict], t: int, fps: float, lead_s: float, threshold: float) -> dict:
-    """What the last second (and ``lead_s``) before frame ``t`` looked like."""
-    w1 = [r for r in rows if t - fps < r["t"] <= t]
-    wl = [r for r in rows if t - lead_s * fps < r["t"] <= t]
-    scores = [r["score"] for r in wl if np.isfinite(r["score"])]
-    last = rows[-1]
-    return {
-        "lost_frames_1s": int(sum(not r["converged"] for r in w1)),
-        "yaw_rate_dps_1s": round(float(np.mean([abs(r["yaw_rate"]) for r in w1])) * 180 / np.pi, 2),
-        "overexposed_max_1s": round(float(max(r["overexposed"] for r in w1)), 4),
-        "underexposed_max_1s": round(float(max(r["underexposed"] for r in w1)), 4),
-        "map_fraction": round(float(last["map_fraction"]), 4),
-        "score_max_lead": round(float(max(scores)), 4) if scores else None,
-        "alerted": bool(scores) and max(scores) > threshold,
-        "frames_since_start": int(last["since_start"]),
-    }
-
-
-# ---------------------------------------------------------------------------------------------
-# The loop.
+    intros, fns = per(introspectors, "introspectors"), per(score_fns, "score_fns")
+    percs, sds = per(perceptions, "perceptions"), per(seeds, "seeds")
+    flights = [
+        _Flight(w, cfg, condition, intros[i], fns[i], percs[i], sds[i], n)
+        for i, w in enumerate(worlds)
+    ]
+    spec = step_spec(cfg, condition, goal.pop())
+    lib = load_library(spec.planner.library)
+    K = jnp.asarray(flights[0].camera.K, jnp.float32)
+    mav = lambda f: MAVState(
+        jnp.asarray(f.p, jnp.float32), jnp.zeros(3, jnp.float32), jnp.float32(f.yaw)
+    )
+    states = jax.tree.map(lambda *a: jnp.stack(a), *[initial_state(mav(f), spec) for f in flights])
+    threshold = np.asarray([f.threshold for f in flights], np.float32)
+    rearm = np.asarray([f.rearm for f in flights], np.int32)
+    clock = time.perf_counter
+    t0 = clock()
+    bar = tqdm.tqdm(
+        total=n * b,
+        desc=desc or f"fly {condition}",
+        disable=not progress,
+        position=position,
+        leave=position is None,
+        unit="frame",
+    )
+    for t in range(n):
+        sensed = [f.sense(t) for f in flights]
+        tic = clock()
+        inputs = FlightInputs(
+            depth=np.stack([s[1] for s in sensed]),
+            score=np.asarray([s[3] for s in sensed], np.float32),
+            start=np.asarray([s[4] for s in sensed], bool),
+            threshold=threshold,
+            rearm=rearm,
+        )
+        states, logs = flight_step_batch(states, inputs, K, lib, spec=spec)
+        host = jax.device_get((states.mav, logs))
+        (pos, vel, yaw), logs = host
+        spent = (clock() - tic) / b
+        resets = []
+        for i, (f, (frame, depth, info, score, _)) in enumerate(zip(flights, sensed, strict=True)):
+            tic = clock()
+            f.stage["planning"] += spent
+            log = {k: v[i] for k, v in logs.items()}
+            clear = float(f.pilot.obstacles.clearance(f.p[None])[0])
+            f.recorder.frame(
+                t, frame, f.p, f.yaw, f.yaw_rate, score, info, float(np.mean(depth > 0)), clear,
+                log, f.since_start,
+            )  # fmt: skip
+            p_new, v_new = np.asarray(pos[i], np.float64), np.asarray(vel[i], np.float64)
+            iv = f.pilot.check(p_new, v_new)
+            if iv is not None:
+                f.recorder.intervention(t, iv, int(log["mode"]))
+                f.p, f.v, f.yaw, f.yaw_rate = iv.reset_to.copy(), np.zeros(3), iv.reset_yaw, 0.0
+                f.restart = True
+                resets.append(i)
+            else:
+                yaw_new = float(yaw[i])
+                f.yaw_rate = _wrap(yaw_new - f.yaw) / spec.dt
+                f.p, f.v, f.yaw = p_new, v_new, yaw_new
+            f.stage["pilot"] += clock() - tic
+        for i in resets:
+            f = flights[i]
+            one = reset_state(jax.tree.map(lambda a, i=i: a[i], states), f.p, f.yaw, spec)
+            states = jax.tree.map(lambda a, x, i=i: a.at[i].set(x), states, one)
+        if progress and (t % 20 == 0 or t == n - 1):
+            rec = flights[0].recorder
+            bar.set_postfix(
+                m=f"{rec.distance:.0f}",
+                interventions=len(rec.interventions),
+                alerts=len(rec.alerts),
+            )
+        bar.update(b)
+    bar.close()
+    seconds = (clock() - t0) / b
+    return [f.recorder.record(condition, f.scoring, seconds, f.stage) for f in flights]
 
 
 def fly_closed_loop(
@@ -418,322 +530,18 @@ def fly_closed_loop(
     desc: str | None = None,
     position: int | None = None,
 ) -> FlightRecord:
-    """Flies one closed-loop flight (module docstring).
-
-    Args:
-      world: the :class:`World` (:func:`make_world`).
-      cfg: the :class:`ClosedLoopConfig`.
-      condition: ``"vo"`` (VO map; the introspector, if given, scores passively),
-        ``"vo+introspection"`` (VO map, emergency maneuvers on alerts) or ``"exact"`` (exact
-        depth; no introspection).
-      introspector: an :class:`~introspect_jax.introspection.online.Introspector` (reset
-        here); required for ``"vo+introspection"`` unless ``score_fn`` is given.
-      score_fn: ``frame -> score`` replacing the introspector (tests, other failure predictors).
-      perception: a map source replacing the condition's (e.g. a blind one in tests).
-      seed: the camera noise stream; None: ``world.seed``.
-      num_frames: frames to fly; None: ``cfg.num_frames``.
-      progress, desc, position: a tqdm bar per flight (``position`` for parallel workers).
-
-    Returns:
-      A :class:`FlightRecord`.
-    """
-    if condition not in CONDITIONS:
-        raise ValueError(f"fly_closed_loop: condition {condition!r} not in {CONDITIONS}")
-    act = condition == "vo+introspection"
-    if condition == "exact":
-        introspector = None  # nothing to introspect (a score_fn is still logged)
-    if act and introspector is None and score_fn is None:
-        raise ValueError('fly_closed_loop: "vo+introspection" needs an introspector or score_fn')
-    seed = world.seed if seed is None else int(seed)
-    n = cfg.num_frames if num_frames is None else int(num_frames)
-    if n < 1:
-        raise ValueError(f"fly_closed_loop: num_frames must be >= 1, got {n}")
-    threshold = cfg.threshold
-    if threshold is None:
-        threshold = float(introspector.threshold) if introspector is not None else 0.5
-    scoring = score_fn is not None or introspector is not None
-    rearm = cfg.rearm_frames
-    if rearm is None:
-        rearm = int(introspector.config.model.flow_length) if introspector is not None else 0
-
-    camera = FlightCamera(
-        world.forest,
-        world.forest_cfg,
-        cfg.image_size,
-        render=cfg.render,
-        effects=cfg.effects,
-        stereo=cfg.stereo,
-        seed=seed,
-    )
-    K = camera.K
-    Kj = jnp.asarray(K, jnp.float32)
-    if perception is None:
-        perception = ExactDepth() if condition == "exact" else IncrementalVO(K, cfg.vo, seed=seed)
-    obstacles = Obstacles(world.forest)
-    pcfg = cfg.planner.replace(goal_yaw=float(world.goal_yaw))
-    ccfg = pcfg.control
-    lib = load_library(pcfg.library)
-    dt = 1.0 / cfg.fps
-    step = _controller(dt, ccfg)
-    em_step = _controller(dt, ccfg.replace(speed=ccfg.emergency_speed, max_yaw_rate=0.0))
-    em_frames = max(1, int(round(ccfg.emergency_duration * cfg.fps)))
-    radius = pcfg.collision.vehicle_radius
-    alt0 = jnp.float32(cfg.altitude_m)
-    allowed = tuple(cfg.maneuvers)
-
-    def state_of(p, v, yaw) -> MAVState:
-        return MAVState(
-            jnp.asarray(p, jnp.float32), jnp.asarray(v, jnp.float32), jnp.asarray(yaw, jnp.float32)
-        )
-
-    p = np.asarray(world.start, np.float64).copy()
-    v = np.zeros(3)
-    yaw = float(world.start_yaw)
-    state = state_of(p, v, yaw)
-    yaw_rate = 0.0
-    restart = True
-    mode, em_left, em_path = DELIBERATIVE, 0, None
-    rearm_left = 0  # frames until alerts may start a maneuver again
-    trail = [p.copy()]  # the collision-free path flown to here (continuous across resets)
-    last_hit, repeats = None, 0
-    since_start = 0
-    prev_alert = False
-    distance = em_distance = 0.0
-    rows: list[dict] = []
-    logs = {k: [] for k in ("position", "yaw", "mode", "score", "best", "converged")}
-    logs.update({k: [] for k in ("map_fraction", "overexposed", "clearance")})
-    interventions: list[dict] = []
-    alerts: list[dict] = []
-    off = np.asarray(cfg.strip_offsets, int)
-    off_int = off - off.max()
-    ring: collections.deque = collections.deque(maxlen=int(max(-off.min(), -off_int.min())) + 1)
-    pending: list[dict] = []
-    strips: dict[str, list[dict]] = {"alert": [], "intervention": []}
-
-    stage = dict.fromkeys(("render", "perception", "introspection", "planning", "pilot"), 0.0)
-    clock = time.perf_counter
-    t0 = clock()
-    bar = tqdm.tqdm(
-        total=n,
-        desc=desc or f"fly {condition}",
-        disable=not progress,
+    """Flies one closed-loop flight: :func:`fly_flights` with one world (its arguments, one
+    each). Returns the :class:`FlightRecord`."""
+    return fly_flights(
+        [world],
+        cfg,
+        condition,
+        introspectors=[introspector],
+        score_fns=[score_fn],
+        perceptions=[perception],
+        seeds=[seed],
+        num_frames=num_frames,
+        progress=progress,
+        desc=desc,
         position=position,
-        leave=position is None,
-        unit="frame",
-    )
-    for t in range(n):
-        # 1. render at the true pose.
-        tic = clock()
-        T = _pose(p, yaw)
-        R = T[:3, :3]
-        frame = camera.capture(t, T, R.T @ np.array([0.0, 0.0, yaw_rate]), R.T @ v)
-
-        def stereo_fn(frame=frame):  # the right view and SGBM count as rendering
-            start = clock()
-            out = camera.stereo_depth(frame)
-            spent = clock() - start
-            stage["render"] += spent
-            stage["perception"] -= spent
-            return out
-
-        toc = clock()
-        stage["render"] += toc - tic
-        # 2. perception.
-        if restart:
-            depth, info = perception.start(frame, stereo_fn)
-            if introspector is not None:
-                introspector.reset()
-            restart, since_start, rearm_left = False, 0, rearm
-        else:
-            depth, info = perception.update(frame, stereo_fn)
-            since_start += 1
-        tic = clock()
-        stage["perception"] += tic - toc
-        # 3. introspection.
-        if score_fn is not None:
-            score = float(score_fn(frame))
-        elif introspector is not None:
-            score = float(introspector.update(frame.rgb))
-        else:
-            score = float("nan")
-        toc = clock()
-        stage["introspection"] += toc - tic
-        alert = bool(score > threshold)
-        onset = alert and (not prev_alert or (act and mode == DELIBERATIVE and rearm_left == 0))
-        prev_alert = alert
-        # 4.-5. emergency maneuver or deliberative planning, then one control step.
-        acted = False
-        armed = rearm_left == 0
-        if act and alert and mode == DELIBERATIVE and armed:
-            idx, path = choose_maneuver(
-                jnp.asarray(depth, jnp.float32), Kj, state, pcfg=pcfg, allowed=allowed
-            )
-            mode, em_left, em_path, acted = EMERGENCY, em_frames, path, True
-            em_name = EMERGENCY_NAMES[int(idx)]
-        rearm_left = max(rearm_left - 1, 0)
-        frame_mode = mode
-        if mode == EMERGENCY:
-            new_state, _ = em_step(state, em_path)
-            em_left -= 1
-            best = -1
-            if em_left == 0:
-                mode, rearm_left = DELIBERATIVE, rearm
-        else:
-            res = plan(jnp.asarray(depth, jnp.float32), Kj, state, lib, alt0, cfg=pcfg)
-            new_state, _ = step(state, res["path_w"])
-            best = int(res["best"])
-        p_new = np.asarray(new_state.position, np.float64)
-        v_new = np.asarray(new_state.velocity, np.float64)
-        yaw_new = float(new_state.yaw)
-        tic = clock()
-        stage["planning"] += tic - toc
-        seg = float(np.linalg.norm(p_new - p))
-        distance += seg
-        if frame_mode == EMERGENCY:
-            em_distance += seg
-
-        clear = float(obstacles.clearance(p[None])[0])
-        row = {
-            "t": t,
-            "score": score,
-            "converged": bool(info.get("converged", True)),
-            "yaw_rate": yaw_rate,
-            "overexposed": frame.overexposed,
-            "underexposed": frame.underexposed,
-            "map_fraction": float(np.mean(depth > 0)),
-            "since_start": since_start,
-        }
-        rows.append(row)
-        rows = rows[-int(max(cfg.lead_s, 1.0) * cfg.fps) - 2 :]
-        for k, val in (
-            ("position", p.copy()),
-            ("yaw", yaw),
-            ("mode", frame_mode),
-            ("score", score),
-            ("best", best),
-            ("converged", row["converged"]),
-            ("map_fraction", row["map_fraction"]),
-            ("overexposed", frame.overexposed),
-            ("clearance", clear),
-        ):
-            logs[k].append(val)
-
-        # Frame strips.
-        u8 = np.round(frame.rgb * 255.0).astype(np.uint8)
-        ring.append((t, u8, score))
-        for s in pending:
-            if t in s["want"]:
-                s["got"][t] = (u8, score)
-        for s in [s for s in pending if len(s["got"]) == len(s["want"])]:
-            pending.remove(s)
-            strips["alert"].append(_strip(s["frame"], s["want"], s["got"]))
-        if onset:
-            alerts.append(
-                {
-                    "frame": t,
-                    "position": np.round(p, 3).tolist(),
-                    "score": round(score, 4),
-                    "acted": acted,
-                    "maneuver": em_name if acted else None,
-                    "during": "emergency"
-                    if (frame_mode == EMERGENCY and not acted)
-                    else ("rearm" if not armed else "deliberative"),
-                    "overexposed": round(frame.overexposed, 4),
-                    "underexposed": round(frame.underexposed, 4),
-                    "yaw_rate_dps": round(abs(yaw_rate) * 180 / np.pi, 2),
-                    "converged": row["converged"],
-                    "map_fraction": round(row["map_fraction"], 4),
-                }
-            )
-            # Strips of the alerts that act (or would act, in the passive condition).
-            room = len(strips["alert"]) + len(pending) < cfg.max_strips
-            if room and (acted or (not act and armed)):
-                want = [int(t + o) for o in off if 0 <= t + o < n]
-                have = {i: (f, sc) for i, f, sc in ring if i in want}
-                pending.append({"frame": t, "want": want, "got": have})
-
-        # 6. the safety pilot.
-        hit = obstacles.time_to_contact(
-            p_new, v_new, radius=radius, horizon_s=cfg.ttc_s, step_m=cfg.ttc_step_m
-        )
-        if hit is not None:
-            near = last_hit is not None and np.linalg.norm(p_new - last_hit) < cfg.reset_repeat_m
-            repeats = repeats + 1 if near else 0
-            last_hit = p_new.copy()
-            path = np.stack(trail + [p_new])
-            pos, new_yaw = safe_reset(
-                obstacles,
-                path,
-                goal_yaw=pcfg.goal_yaw,
-                back_m=cfg.reset_back_m * (repeats + 1),
-                clearance_m=cfg.reset_clearance_m,
-                radius=radius + pcfg.collision.margin,
-                lookahead_m=cfg.reset_lookahead_m,
-                max_turn_deg=cfg.reset_max_turn_deg,
-                step_deg=cfg.reset_step_deg,
-            )
-            rec = {
-                "frame": t,
-                "position": np.round(p_new, 3).tolist(),
-                "kind": hit[1],
-                "ttc_s": round(hit[0], 3),
-                "mode": "emergency" if frame_mode == EMERGENCY else "deliberative",
-                "reset_to": np.round(pos, 3).tolist(),
-                "reset_yaw": round(new_yaw, 4),
-                "repeat": repeats,
-            }
-            rec.update(_diagnostics(rows, t, cfg.fps, cfg.lead_s, threshold))
-            interventions.append(rec)
-            if len(strips["intervention"]) < cfg.max_strips:
-                want = [int(t + o) for o in off_int if t + o >= 0]
-                have = {i: (f, sc) for i, f, sc in ring if i in want}
-                strips["intervention"].append(_strip(t, want, have))
-            p, v, yaw, yaw_rate = pos, np.zeros(3), new_yaw, 0.0
-            state = state_of(p, v, yaw)
-            # The path back to the reset point stays the trail (the pilot flew it back).
-            at = np.nonzero(np.all(path == pos, axis=1))[0]
-            trail = list(path[: int(at[-1]) + 1]) if at.size else [p.copy()]
-            restart, mode, em_left, em_path, prev_alert = True, DELIBERATIVE, 0, None, False
-        else:
-            yaw_rate = _wrap(yaw_new - yaw) / dt
-            p, v, yaw, state = p_new, v_new, yaw_new, new_state
-            trail.append(p.copy())
-        stage["pilot"] += clock() - tic
-        if progress and (t % 20 == 0 or t == n - 1):
-            bar.set_postfix(
-                m=f"{distance:.0f}", interventions=len(interventions), alerts=len(alerts)
-            )
-        bar.update(1)
-    bar.close()
-    return FlightRecord(
-        condition=condition,
-        fps=float(cfg.fps),
-        threshold=float(threshold) if scoring else float("nan"),
-        distance_m=float(distance),
-        emergency_distance_m=float(em_distance),
-        position=np.asarray(logs["position"], np.float64).reshape(-1, 3),
-        yaw=np.asarray(logs["yaw"], np.float64),
-        mode=np.asarray(logs["mode"], np.int8),
-        score=np.asarray(logs["score"], np.float32),
-        best=np.asarray(logs["best"], np.int16),
-        converged=np.asarray(logs["converged"], bool),
-        map_fraction=np.asarray(logs["map_fraction"], np.float32),
-        overexposed=np.asarray(logs["overexposed"], np.float32),
-        clearance=np.asarray(logs["clearance"], np.float32),
-        interventions=interventions,
-        alerts=alerts,
-        strips=strips,
-        seconds=clock() - t0,
-        stage_seconds=stage,
-        lead_s=float(cfg.lead_s),
-    )
-
-
-def _strip(frame: int, want: list[int], got: dict) -> dict:
-    idx = sorted(i for i in want if i in got)
-    return {
-        "frame": int(frame),
-        "indices": np.asarray(idx, np.int32),
-        "frames": np.stack([got[i][0] for i in idx]),
-        "scores": np.asarray([got[i][1] for i in idx], np.float32),
-    }
+    )[0]

@@ -83,3 +83,61 @@ def bootstrap_interval(
     lo, hi = np.quantile(ratio, [a / 2, 1 - a / 2], method="inverted_cdf")  # inf-safe
     f = lambda x: float(x) if np.isfinite(x) else None
     return f(lo), f(hi)
+
+
+def failure_sites(positions: Sequence[Sequence[float]], radius_m: float) -> int:
+    """Distinct failure sites among intervention positions (N, 3) metres: the connected
+    groups of positions chained within ``radius_m`` of each other (single linkage), so that the
+    same trap met again and again counts once."""
+    p = np.asarray(positions, np.float64).reshape(-1, 3)
+    n = p.shape[0]
+    if n == 0:
+        return 0
+    near = np.linalg.norm(p[:, None] - p[None], axis=-1) <= radius_m
+    label = np.arange(n)
+    for _ in range(n):  # propagate the smallest label through the links
+        new = np.where(near, label[None, :], n).min(1)
+        if np.array_equal(new, label):
+            break
+        label = new
+    return int(np.unique(label).size)
+
+
+def paired_ratio(
+    dist_a: Sequence[float],
+    count_a: Sequence[int],
+    dist_b: Sequence[float],
+    count_b: Sequence[int],
+    *,
+    confidence: float = 0.95,
+    resamples: int = 2000,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The ratio of distance per intervention of arm A to arm B, ``(sum D_a / sum N_a) /
+    (sum D_b / sum N_b)``, with a percentile bootstrap over the pairs (entry k of each
+    sequence is the same forest and seed flown by both arms; the pairs are resampled whole,
+    so the interval keeps the pairing and the clustering of interventions within a flight).
+
+    Returns ``{"estimate", "lo", "hi", "pairs"}``; None where the ratio is infinite (A had no
+    intervention) or undefined (neither had one: NaN resamples count as neither side).
+    """
+    da, ca = np.asarray(dist_a, np.float64), np.asarray(count_a, np.float64)
+    db, cb = np.asarray(dist_b, np.float64), np.asarray(count_b, np.float64)
+    if not (da.shape == ca.shape == db.shape == cb.shape) or da.ndim != 1:
+        raise ValueError("paired_ratio: the four sequences must have one entry per pair")
+    if da.size == 0:
+        return {"estimate": None, "lo": None, "hi": None, "pairs": 0}
+
+    def ratio(sa, na, sb, nb):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (sa * nb) / (na * sb)  # (sa / na) / (sb / nb); inf when na = 0
+
+    est = ratio(da.sum(), ca.sum(), db.sum(), cb.sum())
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, da.size, (resamples, da.size))
+    r = ratio(da[idx].sum(1), ca[idx].sum(1), db[idx].sum(1), cb[idx].sum(1))
+    r = np.where(np.isnan(r), 1.0, r)  # neither arm failed in a resample: no difference seen
+    a = 1.0 - confidence
+    lo, hi = np.quantile(r, [a / 2, 1 - a / 2], method="inverted_cdf")
+    f = lambda x: float(x) if np.isfinite(x) else None
+    return {"estimate": f(est), "lo": f(lo), "hi": f(hi), "pairs": int(da.size)}
