@@ -53,7 +53,7 @@ def main(argv=None) -> list[tuple[str, dict]]:
     else:
         intro, which = untrained_introspector(0, "demo"), "untrained demo-preset network"
     cfg = ClosedLoopConfig(image_size=(w, h), duration_s=args.frames / 20.0)
-    nomem = cfg.replace(memory=MemoryConfig(enabled=False))
+    nomem = cfg.replace(memory=MemoryConfig(enabled=False), maneuver_choice="map")
     runs = [
         ("exact", "exact", None, cfg, 1),
         ("exact, current map only", "exact", None, nomem, 1),

@@ -168,6 +168,10 @@ def test_maneuver_choice_is_the_planners_rule_and_keeps_to_the_allowed_ones():
         sim.ClosedLoopConfig(maneuvers=("sideways",))
     with pytest.raises(ValueError, match="maneuver_choice"):
         sim.ClosedLoopConfig(maneuver_choice="random")
+    with pytest.raises(ValueError, match='use maneuver_choice="map"'):
+        sim.ClosedLoopConfig(memory=P.MemoryConfig(enabled=False))
+    with pytest.raises(ValueError, match="MemoryConfig.unknown"):
+        P.MemoryConfig(unknown="maybe")
 
 
 # ----------------------------------------------------------------------------- emergency
@@ -272,34 +276,6 @@ def test_flight_camera_stereo_depth_has_no_blind_band():
     assert not np.any(old[:, :d_px] > 0)
 
 
-# ----------------------------------------------------------------------------- determinism
-
-
-def test_closed_loop_is_deterministic_for_a_seed():
-    intro = E._introspector(E.UNTRAINED, "vo")
-    cfg = CFG  # threshold 0.45: the untrained network's scores sit around it
-    world = sim.make_world("high_density", 0, cfg)
-    runs = [
-        sim.fly_closed_loop(world, cfg, "vo+introspection", introspector=intro, num_frames=10)
-        for _ in range(2)
-    ]
-    a, b = runs
-    # The same seed through the same compiled programs: bit-identical.
-    np.testing.assert_array_equal(a.position, b.position)
-    np.testing.assert_array_equal(a.score, b.score)
-    np.testing.assert_array_equal(a.mode, b.mode)
-    timing = ("wall_s", "ms_per_frame", "stage_ms_per_frame")
-    untimed = lambda r: {k: v for k, v in r.summary().items() if k not in timing}
-    assert untimed(a) == untimed(b) and a.interventions == b.interventions
-    assert np.isfinite(a.score).all() and a.converged.any()
-    # Another seed: another forest and noise, another flight.
-    other = sim.make_world("high_density", 1, cfg)
-    c = sim.fly_closed_loop(other, cfg, "vo+introspection", introspector=intro, num_frames=4)
-    assert not np.array_equal(a.score[:4], c.score)
-    w2 = sim.make_world("high_density", 0, cfg)
-    np.testing.assert_array_equal(w2.forest.trunk_base, world.forest.trunk_base)
-
-
 # ----------------------------------------------------------------------------- statistics
 
 
@@ -320,11 +296,39 @@ def test_poisson_interval_matches_the_chi_square_form():
     assert lo is not None and lo <= 30.0 and (hi is None or hi >= 20.0)
 
 
+def test_failure_sites_are_single_linkage_clusters():
+    from scipy.cluster.hierarchy import fcluster, linkage
+
+    rng = np.random.default_rng(3)
+    centres = rng.uniform(0, 60, (5, 3)) * [1, 1, 0]
+    sizes = (1, 4, 2, 6, 3)
+    pts = np.concatenate(
+        [c + rng.normal(0, 0.6, (k, 3)) for c, k in zip(centres, sizes, strict=True)]
+    )
+    for r in (0.5, 3.0, 10.0):
+        ref = len(set(fcluster(linkage(pts, "single"), r, criterion="distance")))
+        assert intervals.failure_sites(pts, r) == ref
+    assert intervals.failure_sites(np.zeros((0, 3)), 3.0) == 0
+
+
+def test_paired_ratio_keeps_the_pairs():
+    # A flies twice B's distance per intervention on every seed: the ratio is 2 in every
+    # resample (exact in float64: sums of integers and halves).
+    db, nb = [40.0, 60.0, 50.0, 30.0], [2, 3, 1, 2]
+    r = intervals.paired_ratio([2 * d for d in db], nb, db, nb, resamples=300)
+    assert r == {"estimate": 2.0, "lo": 2.0, "hi": 2.0, "pairs": 4}
+    # No intervention in A: infinite; neither failed: undefined (None), the resamples count 1.
+    inf = intervals.paired_ratio([50.0, 50.0], [0, 0], [50.0, 50.0], [1, 0], resamples=300)
+    assert inf["estimate"] is None and inf["hi"] is None and inf["lo"] >= 1.0
+    with pytest.raises(ValueError, match="one entry per pair"):
+        intervals.paired_ratio([1.0], [1], [1.0, 2.0], [1, 1])
+
+
 # ----------------------------------------------------------------------------- the script
 
 
 @pytest.mark.slow
-def test_fly_script_runs_end_to_end_and_resumes(tmp_path):
+def test_fly_script_runs_end_to_end_resumes_and_is_deterministic(tmp_path):
     spec = importlib.util.spec_from_file_location("fly", ROOT / "experiments" / "fly.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
@@ -349,9 +353,27 @@ def test_fly_script_runs_end_to_end_and_resumes(tmp_path):
     assert len(flight["log"]["position"]) == CFG.num_frames
     assert records.load_strips(tmp_path / "flights" / "vo_introspection_high_density_s0.json",
                          "alert", 0)["frames"].dtype == np.uint8  # fmt: skip
+    # Deterministic for a seed: the same flight flown again here (the same compiled programs)
+    # gives the file's log and totals exactly (positions to the millimetre, as the file
+    # keeps them); another seed is another forest and noise, another flight.
+    intro = E._introspector(E.UNTRAINED, "vo")
+    world = sim.make_world("high_density", 0, CFG)
+    again = sim.fly_closed_loop(world, CFG, "vo+introspection", introspector=intro)
+    assert again.log() == flight["log"]
+    timing = ("wall_s", "ms_per_frame", "stage_ms_per_frame")
+    untimed = lambda d: {k: v for k, v in d.items() if k not in timing}  # noqa: E731
+    assert untimed(again.summary()) == untimed(flight["summary"])
+    assert np.isfinite(again.score).all() and again.converged.any()
+    other = sim.make_world("high_density", 1, CFG)
+    c = sim.fly_closed_loop(other, CFG, "vo+introspection", introspector=intro, num_frames=4)
+    assert not np.array_equal(again.score[:4], c.score)
+    w2 = sim.make_world("high_density", 0, CFG)
+    np.testing.assert_array_equal(w2.forest.trunk_base, world.forest.trunk_base)
     # Run again: every flight is found finished; changing the loop re-flies what it changes.
     again = mod.main(args)
     assert again["flown_this_run"] == 0 and again["conditions"] == rows
+    assert any(p["a"] == "vo+introspection" and p["b"] == "vo" for p in summary["paired"])
+    assert all("failure_sites" in r for r in rows)
     stale = mod.main(
         args + ["--set", "loop.ttc_s=0.4", "--set", 'conditions=["exact"]']
     )  # fmt: skip

@@ -300,3 +300,21 @@ def test_validation_and_nan_policy():
     omitted = M.evaluate_scores(bad, {"a": s_bad, "b": s}, nan_policy="omit")
     direct = M.evaluate_scores(e[keep], {"a": s[keep], "b": s[keep]})
     assert omitted == direct  # the same computation on the same frames: equal exactly
+
+
+def test_calibration_error_matches_sklearn_calibration_curve():
+    from sklearn.calibration import calibration_curve
+
+    from introspect_jax.introspection import evaluation as E
+
+    rng = np.random.default_rng(5)
+    score = rng.uniform(0, 1, 2000)
+    event = rng.uniform(0, 1, 2000) < score**2  # over-confident: a real gap
+    rows = E.reliability(score, event, bins=10)
+    true, pred = calibration_curve(event, score, n_bins=10, strategy="uniform")
+    counts = np.histogram(score, bins=np.linspace(0, 1, 11))[0]
+    counts = counts[counts > 0]
+    ref = np.sum(counts * np.abs(true - pred)) / counts.sum()
+    # float64 means of <= 2000 values: ~1e-15 relative.
+    np.testing.assert_allclose(E.calibration_error(rows), ref, rtol=1e-10)
+    assert E.calibration_error(E.reliability(np.zeros(0), np.zeros(0, bool))) == 0.0

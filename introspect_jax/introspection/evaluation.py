@@ -286,3 +286,11 @@ def reliability(score: np.ndarray, event: np.ndarray, bins: int = 10) -> dict[st
             rows["frequency"].append(float(ev[m].mean()))
             rows["frames"].append(int(m.sum()))
     return rows
+
+
+def calibration_error(rows: dict[str, list]) -> float:
+    """Expected calibration error of :func:`reliability`'s rows: the frame-weighted mean of
+    ``|mean score - event frequency|`` over the bins (0 with no frames)."""
+    n = np.asarray(rows["frames"], np.float64)
+    gap = np.abs(np.asarray(rows["score"], np.float64) - np.asarray(rows["frequency"], np.float64))
+    return float(np.sum(n * gap) / n.sum()) if n.sum() > 0 else 0.0

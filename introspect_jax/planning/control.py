@@ -203,16 +203,21 @@ def choose_emergency(
     clear = clearance(paths, points_c, valid)
     clear = jnp.minimum(clear, 1e3)
     end_alt = altitude - paths[:, -1, 1]  # camera y is down
+    return _best_maneuver(clear, end_alt, cfg, allowed, "choose_emergency")
+
+
+def _best_maneuver(room, end_alt, cfg: ControlConfig, allowed, who: str) -> jax.Array:
+    """The maneuver with the most ``room`` (8,) among those whose end height ``end_alt`` (8,)
+    is within [min_altitude, max_altitude] (the others rank below), restricted to ``allowed``;
+    the first maximum: the documented tie order."""
     ok = (end_alt >= cfg.min_altitude) & (end_alt <= cfg.max_altitude)
-    score = jnp.where(ok, clear, -1.0 + clear * 1e-3)
+    score = jnp.where(ok, room, -1.0 + room * 1e-3)
     if allowed is not None:
         bad = [n for n in allowed if n not in EMERGENCY_NAMES]
         if bad or not allowed:
-            raise ValueError(
-                f"choose_emergency: allowed {allowed!r}; choose from {EMERGENCY_NAMES}"
-            )
+            raise ValueError(f"{who}: allowed {allowed!r}; choose from {EMERGENCY_NAMES}")
         score = jnp.where(jnp.asarray([n in allowed for n in EMERGENCY_NAMES]), score, -jnp.inf)
-    return jnp.argmax(score).astype(jnp.int32)  # first maximum: the documented tie order
+    return jnp.argmax(score).astype(jnp.int32)
 
 
 def brake_step(state: MAVState, dt: float, cfg: ControlConfig = ControlConfig()) -> MAVState:
@@ -280,14 +285,4 @@ def choose_emergency_cloud(
     unseen = ~jnp.asarray(seen_mask, bool)
     first = jnp.min(jnp.where(unseen, arc, 1e3), -1)
     free = jnp.minimum(clear, first)
-    end_alt = paths_w[:, -1, 2]
-    ok = (end_alt >= cfg.min_altitude) & (end_alt <= cfg.max_altitude)
-    score = jnp.where(ok, free, -1.0 + free * 1e-3)
-    if allowed is not None:
-        bad = [n for n in allowed if n not in EMERGENCY_NAMES]
-        if bad or not allowed:
-            raise ValueError(
-                f"choose_emergency_cloud: allowed {allowed!r}; choose from {EMERGENCY_NAMES}"
-            )
-        score = jnp.where(jnp.asarray([n in allowed for n in EMERGENCY_NAMES]), score, -jnp.inf)
-    return jnp.argmax(score).astype(jnp.int32)
+    return _best_maneuver(free, paths_w[:, -1, 2], cfg, allowed, "choose_emergency_cloud")

@@ -406,16 +406,7 @@ def evaluate(
             "regressor": info,
             "alert_rate": float(np.mean(ours > cfg.threshold)),
             "event_rate_test": float(event_test.mean()),
-            "calibration_error_test": float(
-                np.sum(
-                    np.asarray(rel[s]["test"]["frames"])
-                    * np.abs(
-                        np.asarray(rel[s]["test"]["score"])
-                        - np.asarray(rel[s]["test"]["frequency"])
-                    )
-                )
-                / max(len(ours), 1)
-            ),
+            "calibration_error_test": E.calibration_error(rel[s]["test"]),
             "modes": failure_modes(test_sequences, {**errors, "task_vs_exact": exact}),
         }
         preds[s] = np.stack(

@@ -2,6 +2,7 @@
 safety pilot who counts the interventions (paper §IV-D, §V-C/D)."""
 
 from introspect_jax.sim.camera import FlightCamera, Frame
+from introspect_jax.sim.collect import CollectConfig, collect_flights
 from introspect_jax.sim.flight import (
     CONDITIONS,
     DELIBERATIVE,
@@ -29,6 +30,7 @@ from introspect_jax.sim.step import (
 
 __all__ = [
     "CONDITIONS",
+    "CollectConfig",
     "DELIBERATIVE",
     "EMERGENCY",
     "OBSTACLE_KINDS",
@@ -47,6 +49,7 @@ __all__ = [
     "Pilot",
     "StepSpec",
     "World",
+    "collect_flights",
     "flight_step",
     "flight_step_batch",
     "flight_step_jit",

@@ -203,6 +203,11 @@ class ClosedLoopConfig(Config):
                 f"ClosedLoopConfig.maneuver_choice must be one of {MANEUVER_CHOICES}, "
                 f"got {self.maneuver_choice!r}"
             )
+        if self.maneuver_choice == "cloud" and not self.memory.enabled:
+            raise ValueError(
+                'ClosedLoopConfig: maneuver_choice="cloud" chooses in the planner\'s memory; '
+                'with memory.enabled=False use maneuver_choice="map"'
+            )
         bad = [m for m in self.maneuvers if m not in EMERGENCY_NAMES]
         if bad or not self.maneuvers:
             raise ValueError(
@@ -394,6 +399,7 @@ def fly_flights(
     progress: bool = False,
     desc: str | None = None,
     position: int | None = None,
+    on_frame: Callable[[int, int, Frame, FlightCamera, dict], None] | None = None,
 ) -> list[FlightRecord]:
     """Flies B closed-loop flights in lockstep (module docstring), one per world: each frame
     renders, perceives and scores every flight, then one vmapped
@@ -416,6 +422,10 @@ def fly_flights(
       num_frames: frames to fly; None: ``cfg.num_frames``.
       progress, desc, position: a tqdm bar over the flights' frames (``position`` for
         parallel workers).
+      on_frame: called as ``on_frame(flight index, t, frame, camera, log)`` after each frame's
+        step (the frame still the camera's last, so ``camera.stereo_depth(frame)`` works; the
+        step's log as host values), before the pilot's check (a recorder of the frames:
+        :mod:`introspect_jax.sim.collect`).
 
     Returns:
       The B :class:`FlightRecord` s, in the order of ``worlds``.
@@ -482,6 +492,8 @@ def fly_flights(
             tic = clock()
             f.stage["planning"] += spent
             log = {k: v[i] for k, v in logs.items()}
+            if on_frame is not None:
+                on_frame(i, t, frame, f.camera, log)
             clear = float(f.pilot.obstacles.clearance(f.p[None])[0])
             f.recorder.frame(
                 t, frame, f.p, f.yaw, f.yaw_rate, score, info, float(np.mean(depth > 0)), clear,
