@@ -7,6 +7,13 @@ new closures retrace them but load XLA's compiled code instead of compiling it a
 the same executable, so results are bit for bit those of a fresh compilation; the two xdist
 workers share it (what one compiled, the other loads); nothing is kept between sessions. Subprocesses started by tests do not inherit it (it is set through
 ``jax.config``, not the environment).
+
+The VO's stereo search compiles one line-search program per buffer size of
+``introspect_jax.vo.mapping.SEARCH_TIERS``; the suite compiles only the whole-image buffer
+(``(1.0,)``), whose results the shipped tiers equal
+(``tests/test_mapping.py::test_compacted_search_equals_the_whole_image_search`` sets its own
+tiers, a superset of the shipped ones, and checks them against it). Subprocesses started by
+tests keep the shipped tiers.
 """
 
 import atexit
@@ -34,3 +41,8 @@ else:
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+from introspect_jax.vo import mapping as _mapping  # noqa: E402
+
+assert set(_mapping.SEARCH_TIERS) <= {0.25, 0.5, 1.0}, "update test_compacted_search's tiers"
+_mapping.SEARCH_TIERS = (1.0,)

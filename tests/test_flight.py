@@ -4,7 +4,6 @@ Every flight here uses the smoke preset's loop (64x48 frames, a light renderer) 
 jitted renderer, VO step and planner compile once for the whole module.
 """
 
-import dataclasses
 import importlib.util
 import json
 import pathlib
@@ -153,19 +152,21 @@ def test_maneuver_choice_is_the_planners_rule_and_keeps_to_the_allowed_ones():
     pts, valid = P.depth_to_obstacles(depth, K)
     ref = int(P.choose_emergency(pts, valid, 1.8))
     cfg = CFG.replace(maneuver_choice="map", brake=False)
-    spec = sim.flight.step_spec(cfg, "vo+introspection", 0.0)
+    spec = sim.flight.step_spec(cfg, 0.0)
     state = S.initial_state(mav, spec)
     idx, path = S.start_maneuver(state, depth, K, spec)
     assert int(idx) == ref
     # float32 paths: the start within ~1 ulp of 1.8 m; the end after <= 60 float32 steps,
     # each rounding by <= ulp(3.3) / 2 = 1.2e-7: <= 7e-6.
     assert np.allclose(np.asarray(path)[0], [0.0, 0.0, 1.8], atol=1e-5)
-    vertical = dataclasses.replace(spec, allowed=("up", "down"))
-    idx, path = S.start_maneuver(state, depth, K, vertical)
+    vertical = S.maneuver_mask(("up", "down"))
+    idx, path = S.start_maneuver(state, depth, K, spec, jnp.asarray(vertical))
     assert P.EMERGENCY_NAMES[int(idx)] == "up"  # down would end below 0.8 m
     np.testing.assert_allclose(np.asarray(path)[-1], [0.0, 0.0, 3.3], atol=1e-5)
     with pytest.raises(ValueError, match="maneuvers"):
         sim.ClosedLoopConfig(maneuvers=("sideways",))
+    with pytest.raises(ValueError, match="choose from"):
+        S.maneuver_mask(("sideways",))
     with pytest.raises(ValueError, match="maneuver_choice"):
         sim.ClosedLoopConfig(maneuver_choice="random")
     with pytest.raises(ValueError, match='use maneuver_choice="map"'):
@@ -316,7 +317,8 @@ def test_paired_ratio_keeps_the_pairs():
     # resample (exact in float64: sums of integers and halves).
     db, nb = [40.0, 60.0, 50.0, 30.0], [2, 3, 1, 2]
     r = intervals.paired_ratio([2 * d for d in db], nb, db, nb, resamples=300)
-    assert r == {"estimate": 2.0, "lo": 2.0, "hi": 2.0, "pairs": 4}
+    assert (r["estimate"], r["lo"], r["hi"], r["pairs"]) == (2.0, 2.0, 2.0, 4)
+    assert r["interventions"] == [8, 8] and r["distance_m"] == [360.0, 180.0]
     # No intervention in A: infinite; neither failed: undefined (None), the resamples count 1.
     inf = intervals.paired_ratio([50.0, 50.0], [0, 0], [50.0, 50.0], [1, 0], resamples=300)
     assert inf["estimate"] is None and inf["hi"] is None and inf["lo"] >= 1.0
@@ -335,7 +337,7 @@ def test_fly_script_runs_end_to_end_resumes_and_is_deterministic(tmp_path):
     args = ["--config", "smoke", "--workdir", str(tmp_path), "--no-progress"]
     summary = mod.main(args)
     rows = summary["conditions"]
-    assert len(rows) == 6 and summary["flown_this_run"] == 6
+    assert len(rows) == 3 and summary["flown_this_run"] == 3
     assert {r["condition"] for r in rows} == set(sim.CONDITIONS)
     for r in rows:
         # A maneuver brakes to rest and translates at 0.5 m/s: less distance in 1.5 s.
@@ -377,4 +379,4 @@ def test_fly_script_runs_end_to_end_resumes_and_is_deterministic(tmp_path):
     stale = mod.main(
         args + ["--set", "loop.ttc_s=0.4", "--set", 'conditions=["exact"]']
     )  # fmt: skip
-    assert stale["flown_this_run"] == 2
+    assert stale["flown_this_run"] == 1

@@ -21,7 +21,8 @@ from introspect_jax.world.render import intrinsics
 CFG = E.preset("smoke").loop  # 64 x 48 maps
 W, H = CFG.image_size
 K = jnp.asarray(intrinsics(CFG.image_size, CFG.render.hfov_deg), jnp.float32)
-SPEC = sim.flight.step_spec(CFG, "vo+introspection", 0.0)
+SPEC = sim.flight.step_spec(CFG, 0.0)
+ALL = S.maneuver_mask()
 
 
 def _trunk_depth(x_right: float, z: float, half_width: float = 0.3) -> np.ndarray:
@@ -48,7 +49,7 @@ def test_trigger_fires_only_armed_alerts_in_deliberative_flight():
     ):
         out, left = S.trigger(
             jnp.float32(score), jnp.float32(0.5), jnp.bool_(prev), jnp.int32(mode),
-            jnp.int32(rearm), act=act,
+            jnp.int32(rearm), jnp.bool_(act),
         )  # fmt: skip
         alert = bool(score > 0.5)  # NaN: False; 0.5 is not above 0.5
         armed = rearm == 0
@@ -60,7 +61,7 @@ def test_trigger_fires_only_armed_alerts_in_deliberative_flight():
         assert int(left) == max(rearm - 1, 0)
 
 
-def _run_steps(scores, depth=None, spec=SPEC, rearm=0, start_at=(0,)):
+def _run_steps(scores, depth=None, spec=SPEC, rearm=0, start_at=(0,), act=True):
     """flight_step over len(scores) frames of one constant map (no rendering, no pilot)."""
     depth = np.zeros((H, W), np.float32) if depth is None else depth
     lib = P.load_library(spec.planner.library)
@@ -69,7 +70,7 @@ def _run_steps(scores, depth=None, spec=SPEC, rearm=0, start_at=(0,)):
     for t, sc in enumerate(scores):
         inputs = S.FlightInputs(
             jnp.asarray(depth), jnp.float32(sc), jnp.bool_(t in start_at), jnp.float32(0.5),
-            jnp.int32(rearm),
+            jnp.int32(rearm), jnp.bool_(act), jnp.asarray(ALL),
         )  # fmt: skip
         state, log = S.flight_step_jit(state, inputs, K, lib, spec=spec)
         logs.append(jax.device_get(log))
@@ -99,8 +100,7 @@ def test_maneuver_starts_above_the_threshold_brakes_and_lasts_3_s():
     _, log = _run_steps(scores, rearm=4)
     assert np.nonzero(log["fired"])[0].tolist() == [5, 5 + em + 6]
     # The passive condition: the same alerts, nothing acts.
-    passive = sim.flight.step_spec(CFG, "vo", 0.0)
-    _, log = _run_steps(scores[:40], spec=passive)
+    _, log = _run_steps(scores[:40], act=False)
     assert (log["mode"] == S.DELIBERATIVE).all() and not log["fired"].any()
     assert log["onset"][[5, 30]].all()
 

@@ -195,7 +195,8 @@ def choose_emergency(
     Args:
       points_c: float (P, 3) obstacle points in the camera frame; valid: bool (P,).
       altitude: the vehicle's height above the ground, metres.
-      allowed: the names the choice is restricted to (same rule among them); None: all 8.
+      allowed: the names the choice is restricted to (same rule among them), or a bool (8,)
+        mask over ``EMERGENCY_NAMES``; None: all 8.
     """
     from introspect_jax.planning.collision import clearance
 
@@ -213,10 +214,12 @@ def _best_maneuver(room, end_alt, cfg: ControlConfig, allowed, who: str) -> jax.
     ok = (end_alt >= cfg.min_altitude) & (end_alt <= cfg.max_altitude)
     score = jnp.where(ok, room, -1.0 + room * 1e-3)
     if allowed is not None:
-        bad = [n for n in allowed if n not in EMERGENCY_NAMES]
-        if bad or not allowed:
-            raise ValueError(f"{who}: allowed {allowed!r}; choose from {EMERGENCY_NAMES}")
-        score = jnp.where(jnp.asarray([n in allowed for n in EMERGENCY_NAMES]), score, -jnp.inf)
+        if isinstance(allowed, (tuple, list)):
+            bad = [n for n in allowed if n not in EMERGENCY_NAMES]
+            if bad or not allowed:
+                raise ValueError(f"{who}: allowed {allowed!r}; choose from {EMERGENCY_NAMES}")
+            allowed = [n in allowed for n in EMERGENCY_NAMES]
+        score = jnp.where(jnp.asarray(allowed, bool), score, -jnp.inf)
     return jnp.argmax(score).astype(jnp.int32)
 
 
@@ -274,7 +277,7 @@ def choose_emergency_cloud(
         (:func:`emergency_paths_world`); points_w: float (P, 3) the memory's world points;
         valid: bool (P,); seen_mask: bool (8, S) samples in seen space
         (:func:`~introspect_jax.planning.memory.seen`).
-      allowed: the names the choice is restricted to; None: all 8.
+      allowed: the names the choice is restricted to, or a bool (8,) mask; None: all 8.
     """
     from introspect_jax.planning.collision import clearance
 

@@ -133,7 +133,7 @@ EXTRA_PRESETS = ("validation", "eval")
 
 
 def preset(name: str) -> FlyConfig:
-    """``smoke`` (a test's seconds), ``demo`` (about 20 minutes on a 2-core CPU), ``validation``
+    """``smoke`` (a test's seconds: one density), ``demo`` (about 20 minutes on a 2-core CPU), ``validation``
     (the flights every choice of the loop is made on: 4 seeds from :data:`VALIDATION_SEED` x
     40 s per density and arm), ``eval`` (the test protocol: 12 seeds x 60 s per density and arm,
     seeds 0-11, disjoint from the validation seeds), ``paper``."""
@@ -153,7 +153,13 @@ def preset(name: str) -> FlyConfig:
             # emergency maneuvers (its alerts mean nothing).
             threshold=0.45,
         )
-        return FlyConfig(loop=loop, seeds=1, introspection_run=UNTRAINED, workers=1)
+        return FlyConfig(
+            loop=loop,
+            densities=("high_density",),
+            seeds=1,
+            introspection_run=UNTRAINED,
+            workers=1,
+        )
     if name == "demo":
         # 4 seeds x 40 s x 2 densities x 3 conditions = 19200 frames (about 240 m of flight
         # per condition); about 135 ms per VO frame (VO 87, render 28, introspection 20) and
@@ -574,11 +580,14 @@ def table(summary: dict[str, Any]) -> str:
             "\n\n| density | A / B | seeds | ratio of m / intervention | 95 % bootstrap "
             "over seeds |\n|---|---|--:|--:|--:|\n"
         )
+        inf = lambda x: "inf" if x is None else f"{x:.2f}"  # noqa: E731
         for p in pairs:
             r = p["ratio"]
+            na, nb = r.get("interventions", [None, None])
+            est = inf(r["estimate"]) if r["estimate"] is not None or (na == 0 and nb) else "-"
             out += (
-                f"| {p['density']} | {p['a']} / {p['b']} | {r['pairs']} | {_fmt3(r['estimate'])}"
-                f" | [{_fmt3(r['lo'])}, {_fmt3(r['hi']) if r['hi'] is not None else 'inf'}] |\n"
+                f"| {p['density']} | {p['a']} / {p['b']} | {r['pairs']} | {est} "
+                f"| [{inf(r['lo'])}, {inf(r['hi'])}] |\n"
             )
     return out
 

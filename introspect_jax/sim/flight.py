@@ -79,6 +79,7 @@ from introspect_jax.sim.step import (
     StepSpec,
     flight_step_batch,
     initial_state,
+    maneuver_mask,
     reset_state,
 )
 from introspect_jax.vo.pipeline import VOConfig
@@ -268,20 +269,18 @@ def _wrap(a: float) -> float:
     return float((a + np.pi) % (2 * np.pi) - np.pi)
 
 
-def step_spec(cfg: ClosedLoopConfig, condition: str, goal_yaw: float) -> StepSpec:
-    """The :class:`~introspect_jax.sim.step.StepSpec` a flight of ``cfg`` in ``condition``
-    compiles its step for."""
+def step_spec(cfg: ClosedLoopConfig, goal_yaw: float) -> StepSpec:
+    """The :class:`~introspect_jax.sim.step.StepSpec` a flight of ``cfg`` compiles its step
+    for (one for every condition: the condition and the maneuver set are step inputs)."""
     pcfg = cfg.planner.replace(goal_yaw=float(goal_yaw))
     return StepSpec(
         planner=pcfg,
         memory=cfg.memory,
         image_size=tuple(cfg.image_size),
         dt=1.0 / cfg.fps,
-        act=condition == "vo+introspection",
         em_frames=max(1, int(round(pcfg.control.emergency_duration * cfg.fps))),
         maneuver_choice=cfg.maneuver_choice,
         brake=cfg.brake,
-        allowed=tuple(cfg.maneuvers),
         altitude=float(cfg.altitude_m),
     )
 
@@ -454,7 +453,7 @@ def fly_flights(
         _Flight(w, cfg, condition, intros[i], fns[i], percs[i], sds[i], n)
         for i, w in enumerate(worlds)
     ]
-    spec = step_spec(cfg, condition, goal.pop())
+    spec = step_spec(cfg, goal.pop())
     lib = load_library(spec.planner.library)
     K = jnp.asarray(flights[0].camera.K, jnp.float32)
     mav = lambda f: MAVState(
@@ -463,6 +462,8 @@ def fly_flights(
     states = jax.tree.map(lambda *a: jnp.stack(a), *[initial_state(mav(f), spec) for f in flights])
     threshold = np.asarray([f.threshold for f in flights], np.float32)
     rearm = np.asarray([f.rearm for f in flights], np.int32)
+    act = np.full(b, condition == "vo+introspection")
+    allowed = np.tile(maneuver_mask(tuple(cfg.maneuvers)), (b, 1))
     clock = time.perf_counter
     t0 = clock()
     bar = tqdm.tqdm(
@@ -482,6 +483,8 @@ def fly_flights(
             start=np.asarray([s[4] for s in sensed], bool),
             threshold=threshold,
             rearm=rearm,
+            act=act,
+            allowed=allowed,
         )
         states, logs = flight_step_batch(states, inputs, K, lib, spec=spec)
         host = jax.device_get((states.mav, logs))

@@ -118,15 +118,21 @@ def paired_ratio(
     sequence is the same forest and seed flown by both arms; the pairs are resampled whole,
     so the interval keeps the pairing and the clustering of interventions within a flight).
 
-    Returns ``{"estimate", "lo", "hi", "pairs"}``; None where the ratio is infinite (A had no
-    intervention) or undefined (neither had one: NaN resamples count as neither side).
+    Returns ``{"estimate", "lo", "hi", "pairs", "interventions": [N_a, N_b], "distance_m":
+    [D_a, D_b]}``; ``lo`` and ``hi`` are None where infinite (resamples where neither arm had
+    an intervention count as a ratio of 1); ``estimate`` is None where infinite (``N_a = 0 <
+    N_b``) or undefined (no intervention in either arm).
     """
     da, ca = np.asarray(dist_a, np.float64), np.asarray(count_a, np.float64)
     db, cb = np.asarray(dist_b, np.float64), np.asarray(count_b, np.float64)
     if not (da.shape == ca.shape == db.shape == cb.shape) or da.ndim != 1:
         raise ValueError("paired_ratio: the four sequences must have one entry per pair")
+    totals = {
+        "interventions": [int(ca.sum()), int(cb.sum())],
+        "distance_m": [round(float(da.sum()), 3), round(float(db.sum()), 3)],
+    }
     if da.size == 0:
-        return {"estimate": None, "lo": None, "hi": None, "pairs": 0}
+        return {"estimate": None, "lo": None, "hi": None, "pairs": 0, **totals}
 
     def ratio(sa, na, sb, nb):
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -140,4 +146,4 @@ def paired_ratio(
     a = 1.0 - confidence
     lo, hi = np.quantile(r, [a / 2, 1 - a / 2], method="inverted_cdf")
     f = lambda x: float(x) if np.isfinite(x) else None
-    return {"estimate": f(est), "lo": f(lo), "hi": f(hi), "pairs": int(da.size)}
+    return {"estimate": f(est), "lo": f(lo), "hi": f(hi), "pairs": int(da.size), **totals}

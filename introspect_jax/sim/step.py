@@ -38,6 +38,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from introspect_jax.planning.collision import depth_to_obstacles
 from introspect_jax.planning.control import (
@@ -75,11 +76,9 @@ class StepSpec:
       memory: the planner's memory (``enabled=False``: the current map only).
       image_size: (width, height) of the maps.
       dt: seconds per frame.
-      act: whether alerts start maneuvers (the ``"vo+introspection"`` condition).
       em_frames: frames of a maneuver (``emergency_duration * fps``).
       maneuver_choice: ``"cloud"`` or ``"map"`` (module docstring).
       brake: maneuvers brake to rest first, and their paths start there.
-      allowed: the maneuvers that may be chosen (names of ``EMERGENCY_NAMES``).
       altitude: the height the planner holds, metres (the flight's start height).
     """
 
@@ -87,11 +86,9 @@ class StepSpec:
     memory: MemoryConfig
     image_size: tuple[int, int]
     dt: float
-    act: bool
     em_frames: int
     maneuver_choice: str = "cloud"
     brake: bool = True
-    allowed: tuple[str, ...] = EMERGENCY_NAMES
     altitude: float = 1.8
 
     def __post_init__(self):
@@ -127,13 +124,27 @@ class FlightInputs(NamedTuple):
     """What the host gives a step: depth float32 (H, W) the perception's map of this frame
     (metres, 0 unknown); score float32 () the introspector's (NaN: none); start bool () the
     perception (re)started at this frame; threshold float32 () the alert threshold; rearm
-    int32 () frames the trigger stays disarmed after a maneuver or a (re)start."""
+    int32 () frames the trigger stays disarmed after a maneuver or a (re)start; act bool ()
+    whether alerts start maneuvers (the ``"vo+introspection"`` condition); allowed bool (8,)
+    the maneuvers that may be chosen (:func:`maneuver_mask`). The last four are the flight's
+    constants: inputs rather than compile-time settings, so that every condition and maneuver
+    set runs one compiled step."""
 
     depth: jax.Array
     score: jax.Array
     start: jax.Array
     threshold: jax.Array
     rearm: jax.Array
+    act: jax.Array
+    allowed: jax.Array
+
+
+def maneuver_mask(names: tuple[str, ...] = EMERGENCY_NAMES) -> np.ndarray:
+    """bool (8,): which of ``EMERGENCY_NAMES`` are in ``names`` (unknown names: ValueError)."""
+    bad = [n for n in names if n not in EMERGENCY_NAMES]
+    if bad or not names:
+        raise ValueError(f"maneuvers {tuple(names)!r}: choose from {EMERGENCY_NAMES}")
+    return np.asarray([n in names for n in EMERGENCY_NAMES])
 
 
 def initial_state(mav: MAVState, spec: StepSpec) -> FlightState:
@@ -177,15 +188,13 @@ class TriggerOut(NamedTuple):
     armed: jax.Array
 
 
-def trigger(
-    score, threshold, prev_alert, mode, rearm_left, *, act: bool
-) -> tuple[TriggerOut, jax.Array]:
+def trigger(score, threshold, prev_alert, mode, rearm_left, act) -> tuple[TriggerOut, jax.Array]:
     """The introspection trigger (module docstring): ``(TriggerOut, rearm_left counted down)``.
 
     Args:
       score: float () (NaN: none, never an alert); threshold: float ().
       prev_alert: bool () the last frame's alert; mode: int32 (); rearm_left: int32 ().
-      act: whether an armed alert in deliberative flight starts a maneuver.
+      act: bool (), whether an armed alert in deliberative flight starts a maneuver.
     """
     alert = jnp.asarray(score > threshold)  # NaN > x is False
     armed = rearm_left == 0
@@ -195,13 +204,14 @@ def trigger(
     return TriggerOut(alert, onset, fire, armed), jnp.maximum(rearm_left - 1, 0)
 
 
-def start_maneuver(state: FlightState, depth, K, spec: StepSpec) -> tuple[jax.Array, jax.Array]:
+def start_maneuver(
+    state: FlightState, depth, K, spec: StepSpec, allowed=None
+) -> tuple[jax.Array, jax.Array]:
     """The maneuver an alert starts now: ``(index into EMERGENCY_NAMES int32 (), world path
-    float32 (16, 3))`` (module docstring)."""
+    float32 (16, 3))`` (module docstring), among the ``allowed`` ones (bool (8,); None: all)."""
     c = spec.planner.control
     mav = state.mav
     origin = stopping_point(mav, spec.dt, c) if spec.brake else mav.position
-    allowed = None if set(spec.allowed) == set(EMERGENCY_NAMES) else spec.allowed
     paths_w = emergency_paths_world(origin, mav.yaw, c, PATH_SAMPLES)
     if spec.maneuver_choice == "cloud":
         mask = seen(state.cloud, paths_w, K, spec.image_size, spec.planner.collision.max_range)
@@ -291,19 +301,19 @@ def flight_step(
             collision=spec.planner.collision,
         )
     state = state._replace(cloud=cloud)
+    act = jnp.asarray(inputs.act, bool)
     trig, rearm_left = trigger(
-        inputs.score, inputs.threshold, state.prev_alert, state.mode, rearm_left, act=spec.act
+        inputs.score, inputs.threshold, state.prev_alert, state.mode, rearm_left, act
     )
-    if spec.act:
-        idx, path = start_maneuver(state, depth, K, spec)
-        fire = trig.fire
-        state = state._replace(
-            mode=jnp.where(fire, EMERGENCY, state.mode),
-            em_left=jnp.where(fire, spec.em_frames, state.em_left),
-            em_path=jnp.where(fire, path, state.em_path),
-            braking=jnp.where(fire, spec.brake, state.braking),
-            maneuver=jnp.where(fire, idx, state.maneuver),
-        )
+    idx, path = start_maneuver(state, depth, K, spec, jnp.asarray(inputs.allowed, bool))
+    fire = trig.fire
+    state = state._replace(
+        mode=jnp.where(fire, EMERGENCY, state.mode),
+        em_left=jnp.where(fire, spec.em_frames, state.em_left),
+        em_path=jnp.where(fire, path, state.em_path),
+        braking=jnp.where(fire, spec.brake, state.braking),
+        maneuver=jnp.where(fire, idx, state.maneuver),
+    )
     emergency = state.mode == EMERGENCY
     em_mav, still_braking = maneuver_step(state, spec)
     de_mav, res = deliberative_step(state, depth, K, lib, spec)
@@ -324,7 +334,7 @@ def flight_step(
         "best": jnp.where(emergency, -1, res["best"]),
         "alert": trig.alert,
         "onset": trig.onset,
-        "fired": trig.fire & spec.act,
+        "fired": trig.fire,
         "armed": trig.armed,
         "maneuver": jnp.where(emergency, state.maneuver, -1),
         "braking": emergency & state.braking,
