@@ -47,6 +47,7 @@ from introspect_jax.introspection.online import (
     INTROSPECTOR_META,
     read_introspector_config,
 )
+from introspect_jax.planning.memory import MemoryConfig
 from introspect_jax.sim import plots
 from introspect_jax.sim.flight import (
     CONDITIONS,
@@ -152,6 +153,8 @@ def preset(name: str) -> FlyConfig:
             # The untrained network's scores sit around 0.45: a threshold there exercises the
             # emergency maneuvers (its alerts mean nothing).
             threshold=0.45,
+            # 64x48 maps give 48 block points a frame: a smaller memory (the tests' time).
+            memory=MemoryConfig(capacity=1024),
         )
         return FlyConfig(
             loop=loop,
