@@ -208,7 +208,7 @@ def test_altitude_hold_adds_to_the_planner_and_is_the_planner_without_it():
 
 
 @pytest.mark.slow
-def test_closed_loop_forest_flight_60m_without_collision():
+def test_closed_loop_forest_flight_100m_without_collision():
     from introspect_jax import world
     from introspect_jax.world.forest import point_segment_distance
 
@@ -233,9 +233,9 @@ def test_closed_loop_forest_flight_60m_without_collision():
         return min(d, p[2])
 
     state = P.initial_state([0.0, 0.0, 1.5], 0.0, 1.5)
-    log = P.fly(depth_fn, dist_fn, state, K, num_frames=850)
+    log = P.fly(depth_fn, dist_fn, state, K, num_frames=1400)
     assert not log.collided, (log.clearance.min(), len(log.position))
-    assert log.distance >= 60.0
+    assert log.distance >= 100.0
     speed = np.linalg.norm(np.diff(log.position, axis=0), axis=-1) * 20.0
     assert abs(np.median(speed) - 1.5) < 0.1  # the controller's speed tracking, not rounding
 

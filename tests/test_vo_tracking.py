@@ -56,9 +56,7 @@ def test_eager_jit_vmap_identical(pairs):
     ids = np.stack([_idepth(pairs[n]["depth_ref"]) for n in names])
     curs = np.stack([pairs[n]["image_cur"] for n in names])
     K = pairs[names[0]]["K"]
-    # Eager (op by op, slow) on the hardest pair; jit and vmap on all three against it and
-    # each other.
-    eager = [align(refs[i], ids[i], curs[i], K) for i in range(len(names))[-1:]]
+    eager = [align(refs[i], ids[i], curs[i], K) for i in range(len(names))]
     jitted = jax.jit(lambda a, b, c: align(a, b, c, K))
     batch = align_batch(refs, ids, curs, K)
     # Not bit-identical: eager (K an argument), jit (K a constant) and vmap are different XLA
@@ -75,12 +73,10 @@ def test_eager_jit_vmap_identical(pairs):
         "good_area": dict(rtol=0, atol=1e-3),
         "usage": dict(rtol=0, atol=1e-3),
     }
-    last = len(names) - 1
     for i in range(len(names)):
         j = jitted(refs[i], ids[i], curs[i])
-        ref = eager[0] if i == last else j  # the others: vmap against jit
-        for f in ref._fields:
-            want = np.asarray(getattr(ref, f))
+        for f in eager[i]._fields:
+            want = np.asarray(getattr(eager[i], f))
             for got in (np.asarray(getattr(j, f)), np.asarray(getattr(batch, f))[i]):
                 if f in tol:
                     np.testing.assert_allclose(got, want, err_msg=f, **tol[f])
