@@ -54,3 +54,13 @@ def test_train_two_stack_script_names_a_missing_weight_file(tmp_path):
         )
     with pytest.raises(SystemExit, match="--config: no such file"):
         mod.main(["--config", str(tmp_path / "missing.json")])
+
+
+def test_onpolicy_script_names_a_bad_setting(tmp_path):
+    # The rounds themselves: tests/test_flight.py (the driver) and the introspection run's tests.
+    mod = _load("onpolicy")
+    with pytest.raises(SystemExit, match="rounds"):
+        mod.main(["--config", "smoke", "--workdir", str(tmp_path), "--set", "rounds=-1"])
+    with pytest.raises(SystemExit, match="systems"):
+        mod.main(["--config", "smoke", "--workdir", str(tmp_path), "--set",
+                  'introspection.data.systems=["vo","depth_cnn"]'])  # fmt: skip

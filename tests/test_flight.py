@@ -380,3 +380,103 @@ def test_fly_script_runs_end_to_end_resumes_and_is_deterministic(tmp_path):
         args + ["--set", "loop.ttc_s=0.4", "--set", 'conditions=["exact"]']
     )  # fmt: skip
     assert stale["flown_this_run"] == 1
+    # A new arm against this run's flights: only it is flown; the baseline's VO and exact
+    # flights are summarised and paired beside it; a baseline with another loop is refused.
+    new = tmp_path / "new"
+    arm = ["--config", "smoke", "--workdir", str(new), "--no-progress", "--set",
+           'conditions=["vo+introspection"]', "--set", f"baseline_run={tmp_path}"]  # fmt: skip
+    s2 = mod.main(arm + ["--set", "loop.threshold=0.4"])
+    assert s2["flown_this_run"] == 1 and s2["threshold"] == 0.4
+    base = {r["condition"]: r for r in rows}
+    got = {r["condition"]: r for r in s2["conditions"]}
+    assert got["vo"] == base["vo"] and got["exact"] == base["exact"]
+    assert any(p["a"] == "vo+introspection" and p["b"] == "vo" for p in s2["paired"])
+    with pytest.raises(ValueError, match="baseline_run.*ttc_s"):
+        mod.main(arm + ["--set", "loop.ttc_s=0.4"])
+
+
+@pytest.mark.slow
+def test_onpolicy_rounds_grow_the_training_set_by_the_flown_frames(tmp_path, monkeypatch):
+    """The rounds' driver: round 0 flies the plain VO, round 1 flies round 0's model acting at
+    its validation threshold; each round trains on the planned sequences and every flown
+    segment so far. The training itself (the introspection run, tested on its own) is replaced
+    by one that saves an untrained network."""
+    import types
+
+    from introspect_jax.introspection.online import save_introspector
+    from introspect_jax.runs import onpolicy as O
+
+    planned = [types.SimpleNamespace(name=f"planned_{k}") for k in range(3)]
+    calls = []
+
+    def train(cfg, workdir, *, train_sequences, val_sequences, test_sequences, **kw):
+        calls.append([q.name for q in train_sequences])
+        workdir.mkdir(parents=True, exist_ok=True)
+        intro = E.untrained_introspector()
+        save_introspector(workdir, intro.params["net"], intro.params["regressors"], intro.config)
+        gain = {"value": 0.1, "low": 0.0, "high": 0.2}
+        return {
+            "systems": {"vo": {"task": {"scores": {"introspection": {"full": gain}}}}},
+            "train_frames": len(train_sequences),
+            "sequences": {"train": len(train_sequences)},
+        }
+
+    monkeypatch.setattr(O.introspection, "run", train)
+    cfg = O.preset("smoke").replace(alert_rate=0.25)
+    out = O.run(cfg, tmp_path, train_sequences=planned[:1], val_sequences=planned[1:2],
+                test_sequences=planned[2:], progress=False)  # fmt: skip
+    assert [r["round"] for r in out["rounds"]] == [0, 1]
+    vf = tmp_path / "validation_frames"
+    vinfo = json.loads((vf / "collect.json").read_text())
+    assert (
+        vinfo["config"]["base_seed"] == E.VALIDATION_SEED and vinfo["config"]["condition"] == "vo"
+    )
+    intro = E.untrained_introspector()
+    scores = np.concatenate([intro.score_sequence(records_seq(vf / e["name"]))
+                             for e in vinfo["sequences"]])  # fmt: skip
+    threshold = np.quantile(scores, 0.75)
+    flown = []
+    for r, names in zip(out["rounds"], calls, strict=True):
+        info = json.loads(
+            (tmp_path / f"round_{r['round']}" / "flights" / "collect.json").read_text()
+        )
+        seqs = [e["name"] for e in info["sequences"]]
+        flown += seqs
+        # The training set: the planned sequences and every segment flown up to this round.
+        assert names == ["planned_0", *flown] and seqs
+        frames = sum(len(records_seq(tmp_path / f"round_{r['round']}" / "flights" / n))
+                     for n in seqs)  # fmt: skip
+        assert r["collection"]["frames_added"] == frames == CFG.num_frames
+        # The threshold: the 1 - 0.25 quantile of the model's scores over the recorded
+        # plain-VO validation flights' frames (the untrained network every round).
+        assert r["threshold"] == pytest.approx(threshold, abs=1e-4)
+        assert r["threshold_frames"] == scores.size
+        val = json.loads(
+            (tmp_path / f"round_{r['round']}" / "validation" / "flights.json").read_text()
+        )
+        assert val["threshold"] == pytest.approx(r["threshold"], abs=1e-4)
+    assert out["rounds"][0]["collection"]["condition"] == "vo"
+    assert out["rounds"][0]["collection"]["alert_rate_cruise"] is None  # nothing scored
+    c1 = out["rounds"][1]["collection"]
+    assert c1["condition"] == "vo+introspection" and c1["alert_rate_cruise"] is not None
+    info1 = json.loads((tmp_path / "round_1" / "flights" / "collect.json").read_text())
+    assert info1["settings"]["loop"]["threshold"] == pytest.approx(
+        out["rounds"][0]["threshold"], abs=1e-4
+    )
+    assert out["validation_vo"]["flights"] == 1 and "| plain VO |" in O.table(out)
+    # Run again: nothing is flown again (the collection flights are kept).
+    from introspect_jax.sim import collect as C
+
+    def flew(*a, **k):
+        raise AssertionError("flew a collection flight again")
+
+    monkeypatch.setattr(C, "fly_flights", flew)
+    again = O.run(cfg, tmp_path, train_sequences=planned[:1], val_sequences=planned[1:2],
+                  test_sequences=planned[2:], progress=False)  # fmt: skip
+    assert again["rounds"] == out["rounds"]
+
+
+def records_seq(path):
+    from introspect_jax.data.formats import read_sequence
+
+    return read_sequence(path)

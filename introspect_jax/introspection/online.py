@@ -43,8 +43,9 @@ from introspect_jax.flow.tv_l1 import tvl1
 from introspect_jax.image import resize_area, rgb_to_grey
 from introspect_jax.introspection import model as IM
 from introspect_jax.introspection.config import IntrospectionConfig
+from introspect_jax.introspection.dataset import IntrospectionDataConfig
 from introspect_jax.models import regressor as hinge
-from introspect_jax.models.alexnet import TwoStackAlexNet
+from introspect_jax.models.alexnet import TwoStackAlexNet, TwoStackConfig
 
 INTROSPECTOR_FILE = "introspector.msgpack"
 INTROSPECTOR_META = "introspector.json"
@@ -155,6 +156,52 @@ def _check_shapes(pfile: Path, net: Any, regressors: Mapping, cfg: Introspection
         )
 
 
+def _network_inputs(data, model, state: IntrospectorState, rgb: jax.Array):
+    """:meth:`Introspector.network_inputs` for the data and model configs."""
+    w, h = data.flow_size
+    S = model.image_size
+    rgb = jnp.asarray(rgb, jnp.float32)
+    grey = resize_area(rgb_to_grey(rgb), (w, h))
+    flow = tvl1(state.prev, grey, config=data.extract.tvl1)
+    level = to_levels(flow, data.extract.bound)  # the flow store's uint8 levels, as float
+    pushed = jnp.concatenate([state.flows[1:], level[None]], axis=0)
+    first = jnp.broadcast_to(level[None], state.flows.shape)
+    flows = jnp.where(state.count == 1, first, jnp.where(state.count > 1, pushed, state.flows))
+    new_state = IntrospectorState(grey, flows, state.count + 1)
+    # As the dataset's reader makes them: interleaved x1 y1 x2 y2 ..., area-resized, rounded.
+    q = jnp.transpose(flows, (1, 2, 0, 3)).reshape(h, w, -1)
+    q = jnp.round(jnp.clip(resize_area(q, (S, S)), 0.0, 255.0))
+    frame = jnp.round(jnp.clip(resize_area(rgb, (S, S)), 0.0, 1.0) * 255.0)
+    return new_state, {"frame": frame, "flow": q}
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_step(key: str):
+    """The jitted pure step ``(params, state, rgb) -> (state, scores)`` for the configs in
+    ``key`` (JSON: model, data, num_bins, normalisation, flow_mean)."""
+    k = json.loads(key)
+    data = IntrospectionDataConfig.from_dict(k["data"])
+    model_cfg = TwoStackConfig.from_dict(k["model"])
+    systems = tuple(data.systems)
+    forward = IM.make_forward(
+        TwoStackAlexNet(model_cfg),
+        len(systems),
+        k["num_bins"],
+        data.flow_scale,
+        k["normalisation"],
+        data.extract.bound,
+        k["flow_mean"],
+    )
+
+    def step(params, state: IntrospectorState, rgb: jax.Array):
+        new_state, inputs = _network_inputs(data, model_cfg, state, rgb)
+        batch = jax.tree.map(lambda x: x[None], inputs)
+        _, fc8 = forward(params["net"], batch, None, False)
+        return new_state, IM.scores(params["regressors"], fc8, systems)[0]
+
+    return jax.jit(step)
+
+
 class Introspector:
     """Streaming failure scores from a trained run (see the module docstring).
 
@@ -174,17 +221,20 @@ class Introspector:
             raise ValueError(f"system {self.system!r} not in this run's {self.systems}")
         self.threshold = config.threshold if threshold is None else float(threshold)
         self.params = {"net": net_params, "regressors": dict(regressors)}
-        model = TwoStackAlexNet(config.model)
-        self._forward = IM.make_forward(
-            model,
-            len(self.systems),
-            config.num_bins,
-            config.data.flow_scale,
-            config.normalisation,
-            config.data.extract.bound,
-            config.flow_mean,
+        # One compiled step per network shape and input pipeline, shared by every introspector
+        # with them (another run's or another round's model compiles nothing).
+        self._step = _compiled_step(
+            json.dumps(
+                {
+                    "model": config.model.to_dict(),
+                    "data": config.data.to_dict(),
+                    "num_bins": config.num_bins,
+                    "normalisation": config.normalisation,
+                    "flow_mean": config.flow_mean,
+                },
+                sort_keys=True,
+            )
         )
-        self._step = jax.jit(self._pure_step)
         if config.data.extract.method != "tvl1":
             warnings.warn(
                 f"the run's flow store was made with {config.data.extract.method!r}; the online "
@@ -241,29 +291,7 @@ class Introspector:
         (state, {"frame": (S, S, 3), "flow": (S, S, 2L)})``, the network inputs on the uint8
         scale of the training pipeline's (:class:`~introspect_jax.introspection.dataset.
         FrameReader`) as float: the same frame, the same stack of flow-store levels."""
-        cfg = self.config
-        w, h = cfg.data.flow_size
-        S = cfg.model.image_size
-        rgb = jnp.asarray(rgb, jnp.float32)
-        grey = resize_area(rgb_to_grey(rgb), (w, h))
-        flow = tvl1(state.prev, grey, config=cfg.data.extract.tvl1)
-        level = to_levels(flow, cfg.data.extract.bound)  # the flow store's uint8 levels, as float
-        pushed = jnp.concatenate([state.flows[1:], level[None]], axis=0)
-        first = jnp.broadcast_to(level[None], state.flows.shape)
-        flows = jnp.where(state.count == 1, first, jnp.where(state.count > 1, pushed, state.flows))
-        new_state = IntrospectorState(grey, flows, state.count + 1)
-        # As the dataset's reader makes them: interleaved x1 y1 x2 y2 ..., area-resized, rounded.
-        q = jnp.transpose(flows, (1, 2, 0, 3)).reshape(h, w, -1)
-        q = jnp.round(jnp.clip(resize_area(q, (S, S)), 0.0, 255.0))
-        frame = jnp.round(jnp.clip(resize_area(rgb, (S, S)), 0.0, 1.0) * 255.0)
-        return new_state, {"frame": frame, "flow": q}
-
-    def _pure_step(self, params, state: IntrospectorState, rgb: jax.Array):
-        new_state, inputs = self.network_inputs(state, rgb)
-        batch = jax.tree.map(lambda x: x[None], inputs)
-        _, fc8 = self._forward(params["net"], batch, None, False)
-        scores = IM.scores(params["regressors"], fc8, self.systems)[0]
-        return new_state, scores
+        return _network_inputs(self.config.data, self.config.model, state, rgb)
 
     def step_fn(self):
         """The jitted pure step ``(params, state, rgb (H, W, 3)) -> (state, scores (systems,))``."""
@@ -288,6 +316,16 @@ class Introspector:
         self.state, scores = self._step(self.params, self.state, rgb)
         self.last_scores = np.asarray(scores)
         return float(self.last_scores[self.systems.index(self.system)])
+
+    def score_sequence(self, seq, num_frames: int | None = None) -> np.ndarray:
+        """float64 (N,): ``self.system``'s score of each of the first ``num_frames`` (all by
+        default) frames of ``seq`` (a :class:`~introspect_jax.data.sequence.Sequence`), fed in
+        order from a reset (the state is reset again afterwards)."""
+        self.reset()
+        n = len(seq) if num_frames is None else min(len(seq), int(num_frames))
+        out = np.asarray([self.update(seq.rgb(i)) for i in range(n)], np.float64)
+        self.reset()
+        return out
 
     @property
     def alert(self) -> bool:

@@ -108,6 +108,11 @@ class FlyConfig(Config):
     # Interventions of a flight chained within this distance are one failure site, metres
     # (a trap met again after the pilot's reset; the reset goes back 1.5 m, more on repeats).
     site_radius_m: float = 3.0
+    # A fly run folder whose flights of the conditions this run does not fly (same densities,
+    # seeds and loop but for the threshold) are read beside this run's: summarised, paired and
+    # plotted with them (a new introspector's arm against an earlier run's VO and exact-depth
+    # flights, without flying those again). "" = none.
+    baseline_run: str = ""
 
     def __post_init__(self):
         bad = [c for c in self.conditions if c not in CONDITIONS]
@@ -164,10 +169,10 @@ def preset(name: str) -> FlyConfig:
             workers=1,
         )
     if name == "demo":
-        # 4 seeds x 40 s x 2 densities x 3 conditions = 19200 frames (about 240 m of flight
-        # per condition); about 135 ms per VO frame (VO 87, render 28, introspection 20) and
-        # 32 ms per exact frame on one core.
-        return FlyConfig(loop=ClosedLoopConfig(duration_s=40.0), seeds=4, workers=2)
+        # 4 seeds x 30 s x 2 densities x 3 conditions = 14400 frames (about 180 m of flight
+        # per condition); about 80 ms per VO frame, 110 with introspection and 30 per exact
+        # frame (benchmarks/flight.py), two processes on two cores.
+        return FlyConfig(loop=ClosedLoopConfig(duration_s=30.0), seeds=4, workers=2)
     return FlyConfig(
         loop=ClosedLoopConfig(image_size=(320, 240), duration_s=300.0),
         seeds=10,
@@ -374,7 +379,21 @@ def _check_introspector(cfg: FlyConfig) -> None:
 
 
 def _flights(cfg: FlyConfig, root: Path) -> dict[tuple[str, str], list[dict]]:
-    return read_flights(root, cfg.densities, cfg.conditions, _seeds(cfg))
+    out = read_flights(root, cfg.densities, cfg.conditions, _seeds(cfg))
+    other = [c for c in CONDITIONS if c not in cfg.conditions]
+    if cfg.baseline_run and other:
+        base = read_flights(cfg.baseline_run, cfg.densities, other, _seeds(cfg))
+        want = {k: v for k, v in cfg.loop.to_dict().items() if k != "threshold"}
+        for rows in base.values():
+            for f in rows:
+                got = {k: v for k, v in f["identity"]["loop"].items() if k != "threshold"}
+                if got != want:
+                    bad = sorted(k for k in want if got.get(k) != want[k])
+                    raise ValueError(
+                        f"FlyConfig.baseline_run: {f['path']} flew another loop ({bad} differ)"
+                    )
+        out.update({k: v for k, v in base.items() if v})
+    return out
 
 
 def _seeds(cfg: FlyConfig) -> range:
@@ -444,6 +463,14 @@ def summarise(cfg: FlyConfig, root: str | os.PathLike) -> dict[str, Any]:
                 "alert_frame_fraction": round(sum(x["alert_frames"] for x in s) / scored, 4)
                 if scored
                 else None,
+                # Alerting frames among the scored ones, in cruise and in maneuvers.
+                **{
+                    f"alert_rate_{m}": _ratio(
+                        sum(x.get(f"alert_frames_{m}", 0) for x in s),
+                        sum(x.get(f"scored_frames_{m}", 0) for x in s),
+                    )
+                    for m in ("cruise", "maneuver")
+                },
                 "emergency_maneuvers": int(sum(x["emergency_maneuvers"] for x in s)),
                 "emergency_time_fraction": round(
                     sum(x["emergency_fraction"] * x["frames"] for x in s) / max(frames, 1), 4
@@ -492,6 +519,10 @@ def summarise(cfg: FlyConfig, root: str | os.PathLike) -> dict[str, Any]:
         "threshold": cfg.loop.threshold,
         "introspection_run": cfg.introspection_run,
     }
+
+
+def _ratio(a: int, b: int) -> float | None:
+    return round(a / b, 4) if b else None
 
 
 def _sites(flight: dict, radius_m: float) -> int:

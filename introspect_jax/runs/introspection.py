@@ -24,7 +24,8 @@
    (``introspector.msgpack`` / ``.json``) for :class:`~introspect_jax.introspection.Introspector`.
 
 Run folder: ``metrics.json``, ``efr.png`` (with interval bands), ``reliability.png``,
-``predictions.npz`` (the test frames), ``tb/``, ``metrics.jsonl``, the checkpoints,
+``predictions.npz`` (the test frames; and ``val_score_<system>``, the calibrated score of
+every validation frame), ``tb/``, ``metrics.jsonl``, the checkpoints,
 ``introspector.*`` (``networks/<system>/`` each with its own for ``networks="per_system"``),
 ``data.json`` (the identities of the training, validation and test sequences: the checkpoints
 resume only on them, and the online example's target chain loads the estimators fitted on the
@@ -352,7 +353,8 @@ def evaluate(
     Returns:
       ``(summary {system: ...}, curves {error: {system: {score: (fr, err, lo, hi)}}},
       regressors {system: HingeRegressor}, per-frame test predictions {system: (N, 7)},
-      reliability rows {system: {split: ...}})``.
+      reliability rows {system: {split: ...}}, the calibrated score of every validation frame
+      {system: (N,)})``.
     """
     from introspect_jax.introspection import evaluation as E
 
@@ -360,7 +362,7 @@ def evaluate(
     col = lambda seqs, s, key: D.stack_targets(targets, seqs, [s], key)[:, 0]
     summary, regressors, preds = {}, {}, {}
     curves: dict[str, dict] = {e: {} for e in ERRORS}
-    rel = {}
+    rel, val_scores = {}, {}
     for s in systems:
         y_val = col(val_sequences, s, "failure")
         extra = {} if prefit is None else {"prefit": prefit[s]}
@@ -387,6 +389,7 @@ def evaluate(
         exact = col(test_sequences, s, "failure_exact")
         event_test = (errors["task"] > cfg.failure_event).astype(np.float64)
         cal_val = np.asarray(hinge.score_map(reg, raw_val), np.float64)
+        val_scores[s] = cal_val
         rel[s] = {
             "validation": E.reliability(cal_val, event_val),
             "test": E.reliability(ours, event_test),
@@ -413,7 +416,7 @@ def evaluate(
             [ours, scores["softmax"], conf, scores["combination"], errors["task"],
              errors["safety"], errors["depth"]], -1,
         )  # fmt: skip
-    return summary, curves, regressors, preds, rel
+    return summary, curves, regressors, preds, rel, val_scores
 
 
 def failure_modes(sequences, errors: dict[str, np.ndarray]) -> dict[str, dict]:
@@ -626,7 +629,7 @@ def run(
             if cfg.mode == "joint":  # the jointly trained regressors, calibrated on validation
                 prefit[s] = hinge.from_params(params["regressors"][s])
     groups = {"val": _groups(val_reader), "test": _groups(test_reader)}
-    summary, curves, regressors, preds, reliability_rows = evaluate(
+    summary, curves, regressors, preds, reliability_rows, val_scores = evaluate(
         targets,
         val_sequences,
         test_sequences,
@@ -679,6 +682,9 @@ def run(
         sequences=groups["test"],
         frames=np.asarray([r.frame for r in test_reader.refs]),
         **preds,
+        # The validation frames' calibrated scores (a flight threshold is chosen on them).
+        val_sequences=groups["val"],
+        **{f"val_score_{s}": v for s, v in val_scores.items()},
     )
 
     from introspect_jax.introspection.plots import plot_efr, plot_reliability

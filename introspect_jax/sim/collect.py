@@ -27,6 +27,7 @@ flight experiment's validation (1000 ..) and test (0 ..) seeds.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from pathlib import Path
 from typing import ClassVar
@@ -95,6 +96,7 @@ def collect_flights(
     perception=None,
     settings: dict | None = None,
     progress: bool = False,
+    offset: int = 0,
 ) -> list[dict]:
     """Flies each world's flight and writes its segments into ``out`` (module docstring).
 
@@ -108,6 +110,8 @@ def collect_flights(
         flight. perception: a map source replacing the condition's (tests).
       settings: recorded as ``meta["collect_settings"]``; a complete segment with the same
         settings is kept.
+      offset: the first world's flight index (the flights of one collection split between
+        processes keep their indices and names).
 
     Returns:
       One entry per written (or kept) sequence: ``name``, ``flight``, ``segment``, ``frames``,
@@ -117,8 +121,8 @@ def collect_flights(
     out.mkdir(parents=True, exist_ok=True)
     settings = json.loads(json.dumps(settings or {}))
     entries = []
-    for k, world in enumerate(worlds):
-        name = names[k] if names else f"fly_{k:03d}_{world.name}_s{world.seed}"
+    for k, world in enumerate(worlds, start=offset):
+        name = names[k - offset] if names else f"fly_{k:03d}_{world.name}_s{world.seed}"
         done = _kept(out, name, settings)
         if done is not None:
             entries += done
@@ -230,27 +234,95 @@ def _kept(out: Path, name: str, settings: dict) -> list[dict] | None:
     return None
 
 
-def collect(out, cfg: CollectConfig = CollectConfig(), *, introspector=None, progress=True):
-    """Flies and records the :class:`CollectConfig`'s flights into ``out`` (resumable); writes
-    ``collect.json`` (the config and the sequences) and ``train.txt`` (every sequence: the
-    collected data is training data; validation and test stay the planned dataset's).
-    Returns the ``collect.json`` content."""
-    worlds = [
-        make_world(cfg.presets[k % len(cfg.presets)], cfg.base_seed + k, cfg.loop)
-        for k in range(cfg.flights)
-    ]
-    entries = collect_flights(
-        out,
-        worlds,
+def _collect_task(task: dict) -> list[dict]:
+    """One flight of :func:`collect` (in a worker process, or this one)."""
+    cfg = CollectConfig.from_json(task["config"])
+    k = task["index"]
+    intro = None
+    if task["introspection_run"]:
+        from introspect_jax.introspection.online import Introspector
+
+        intro = Introspector.load(task["introspection_run"], system=task["system"])
+    world = make_world(cfg.presets[k % len(cfg.presets)], cfg.base_seed + k, cfg.loop)
+    return collect_flights(
+        task["out"],
+        [world],
         cfg.loop,
         cfg.condition,
         min_frames=cfg.min_frames,
-        introspector=introspector,
-        settings=cfg.to_dict(),
-        progress=progress,
+        introspector=intro,
+        settings=task["settings"],
+        progress=task["progress"],
+        offset=k,
     )
-    info = {"config": cfg.to_dict(), "sequences": entries}
+
+
+def collect(
+    out,
+    cfg: CollectConfig = CollectConfig(),
+    *,
+    introspection_run: str | None = None,
+    system: str = "vo",
+    workers: int = 1,
+    split: str = "train",
+    progress: bool = True,
+) -> dict:
+    """Flies and records the :class:`CollectConfig`'s flights into ``out`` (resumable), each
+    flight in one of ``workers`` processes; writes ``collect.json`` (the config and the
+    sequences) and ``<split>.txt`` (every sequence; by default ``train.txt``: collected data is
+    training data, validation and test stay the planned dataset's). Returns the
+    ``collect.json`` content.
+
+    Args:
+      introspection_run: a ``train_introspection.py`` run folder whose online model scores the
+        frames (required by ``"vo+introspection"``: its alerts start the maneuvers), for
+        ``system``; its weight file's hash is part of the settings (another model: flown again).
+    """
+    import multiprocessing
+
+    from introspect_jax.introspection.online import INTROSPECTOR_FILE
+
+    if cfg.condition == "vo+introspection" and not introspection_run:
+        raise ValueError('collect: condition "vo+introspection" needs an introspection_run')
+    settings = cfg.to_dict()
+    if introspection_run:
+        f = Path(introspection_run) / INTROSPECTOR_FILE
+        if not f.is_file():
+            raise FileNotFoundError(f"collect: no online model {f} (train it first)")
+        settings["introspector"] = hashlib.sha1(f.read_bytes()).hexdigest()
+        settings["system"] = system
+    settings = json.loads(json.dumps(settings))
+    tasks = [
+        {
+            "config": cfg.to_json(),
+            "index": k,
+            "out": str(out),
+            "introspection_run": introspection_run or "",
+            "system": system,
+            "settings": settings,
+            "progress": progress and workers <= 1,
+        }
+        for k in range(cfg.flights)
+    ]
+    Path(out).mkdir(parents=True, exist_ok=True)
+    if workers <= 1 or len(tasks) <= 1:
+        results = [_collect_task(t) for t in tasks]
+    else:
+        import tqdm
+
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(min(workers, len(tasks))) as pool:
+            results = list(
+                tqdm.tqdm(
+                    pool.imap(_collect_task, tasks),
+                    total=len(tasks),
+                    desc="collection flights",
+                    disable=not progress,
+                )
+            )
+    entries = [e for r in results for e in r]
+    info = {"config": cfg.to_dict(), "settings": settings, "sequences": entries}
     out = Path(out)
     (out / "collect.json").write_text(json.dumps(info, indent=1))
-    (out / "train.txt").write_text("".join(f"{e['name']}\n" for e in entries))
+    (out / f"{split}.txt").write_text("".join(f"{e['name']}\n" for e in entries))
     return info

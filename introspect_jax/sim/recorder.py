@@ -15,6 +15,15 @@ from introspect_jax.planning.control import EMERGENCY_NAMES
 DELIBERATIVE, EMERGENCY = 0, 1  # the flight modes (as introspect_jax.sim.step)
 
 
+def _mode_counts(above: np.ndarray, scored: np.ndarray, maneuver: np.ndarray) -> dict:
+    """Scored and alerting frames in cruise (deliberative) and in maneuvers."""
+    out = {}
+    for name, sel in (("cruise", scored & ~maneuver), ("maneuver", scored & maneuver)):
+        out[f"scored_frames_{name}"] = int(np.sum(sel))
+        out[f"alert_frames_{name}"] = int(np.sum(above[sel] > 0))
+    return out
+
+
 @dataclasses.dataclass
 class FlightRecord:
     """What a flight did. Per-frame arrays have N = frames entries (frame t's values at the time
@@ -95,6 +104,8 @@ class FlightRecord:
             "scored_frames": int(scored.sum()),
             "emergency_maneuvers": int(sum(a["acted"] for a in self.alerts)),
             "emergency_fraction": float(np.mean(self.mode == EMERGENCY)) if n else 0.0,
+            # Alerting / scored frames in calm flight and in maneuvers (the alert rates).
+            **_mode_counts(above, scored, self.mode == EMERGENCY),
             "interventions_alerted": len(alerted),
             "alert_window_fraction": round(float(np.mean(window)), 4) if scored.any() else None,
             "vo_lost_frames": int(np.sum(~self.converged)),
