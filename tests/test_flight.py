@@ -326,6 +326,28 @@ def test_paired_ratio_keeps_the_pairs():
         intervals.paired_ratio([1.0], [1], [1.0, 2.0], [1, 1])
 
 
+@pytest.mark.parametrize("na, nb", [(0, 10), (3, 7), (5, 5), (9, 1), (4, 0), (1, 1)])
+def test_rate_ratio_interval_is_clopper_pearson_mapped_to_the_ratio(na, nb):
+    from scipy.stats import binomtest
+
+    da, db = 395.5, 1068.1
+    lo, hi = intervals.rate_ratio_interval(da, na, db, nb, 0.95)
+    ci = binomtest(na, na + nb).proportion_ci(0.95, method="exact")
+    ratio = lambda p: (1 - p) * da / (p * db)  # noqa: E731  (A's m / intervention over B's)
+    # Bisection to 2^-100 on p; scipy's roots to ~1e-12 relative: 1e-8 on the ratio.
+    if ci.high < 1:
+        assert lo == pytest.approx(ratio(ci.high), rel=1e-8)
+    else:
+        assert lo == 0.0
+    if ci.low > 0:
+        assert hi == pytest.approx(ratio(ci.low), rel=1e-8)
+    else:
+        assert hi is None
+    assert intervals.rate_ratio_interval(da, 0, db, 0) == (None, None)
+    r = intervals.paired_ratio([da], [na], [db], [nb], resamples=10)
+    assert r["exact"] == [lo, hi]
+
+
 # ----------------------------------------------------------------------------- the script
 
 

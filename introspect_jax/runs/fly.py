@@ -612,16 +612,18 @@ def table(summary: dict[str, Any]) -> str:
     if pairs:
         out += (
             "\n\n| density | A / B | seeds | ratio of m / intervention | 95 % bootstrap "
-            "over seeds |\n|---|---|--:|--:|--:|\n"
+            "over seeds | 95 % exact conditional (Poisson counts) |\n|---|---|--:|--:|--:|--:|\n"
         )
         inf = lambda x: "inf" if x is None else f"{x:.2f}"  # noqa: E731
         for p in pairs:
             r = p["ratio"]
             na, nb = r.get("interventions", [None, None])
             est = inf(r["estimate"]) if r["estimate"] is not None or (na == 0 and nb) else "-"
+            ex = r.get("exact") or [None, None]
+            exact = "-" if ex[0] is None else f"[{ex[0]:.2f}, {inf(ex[1])}]"
             out += (
                 f"| {p['density']} | {p['a']} / {p['b']} | {r['pairs']} | {est} "
-                f"| [{inf(r['lo'])}, {inf(r['hi'])}] |\n"
+                f"| [{inf(r['lo'])}, {inf(r['hi'])}] | {exact} |\n"
             )
     return out
 

@@ -103,6 +103,53 @@ def failure_sites(positions: Sequence[Sequence[float]], radius_m: float) -> int:
     return int(np.unique(label).size)
 
 
+def _binom_cdf(k: int, n: int, p: float) -> float:
+    """P(X <= k) for X ~ Binomial(n, p)."""
+    if k < 0:
+        return 0.0
+    if k >= n or p <= 0.0:
+        return 1.0
+    if p >= 1.0:
+        return 0.0
+    lp, lq = math.log(p), math.log1p(-p)
+    c = lambda i: math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1)  # noqa: E731
+    return float(min(1.0, sum(math.exp(c(i) + i * lp + (n - i) * lq) for i in range(k + 1))))
+
+
+def _bisect_p(f, target: float) -> float:
+    """Root in [0, 1] of the decreasing f(p) = target."""
+    lo, hi = 0.0, 1.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if f(mid) > target else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def rate_ratio_interval(
+    dist_a: float, count_a: int, dist_b: float, count_b: int, confidence: float = 0.95
+) -> tuple[float | None, float | None]:
+    """Exact conditional interval of the ratio of distance per intervention of arm A to arm B
+    (``(D_a / N_a) / (D_b / N_b)``, i.e. B's intervention rate over A's), interventions as
+    Poisson processes in distance: given ``N = N_a + N_b``, ``N_a`` is binomial with
+    ``p = r_a D_a / (r_a D_a + r_b D_b)``; the Clopper-Pearson interval of ``p`` maps to the
+    ratio ``(1 - p) D_a / (p D_b)``. Defined when ``N > 0`` also with ``N_a = 0`` (then the
+    upper end is infinite) where a bootstrap is degenerate; it assumes independent counts
+    (interventions that cluster within a flight make it too narrow). Returns ``(lo, hi)``,
+    None where infinite or undefined (``N = 0``: both None)."""
+    na, nb = int(count_a), int(count_b)
+    n = na + nb
+    if n == 0 or dist_a <= 0 or dist_b <= 0:
+        return None, None
+    a = 1.0 - confidence
+    # Clopper-Pearson: lo_p solves P(X >= na | p) = a/2, hi_p solves P(X <= na | p) = a/2.
+    lo_p = 0.0 if na == 0 else _bisect_p(lambda q: _binom_cdf(na - 1, n, q), 1 - a / 2)
+    hi_p = 1.0 if na == n else _bisect_p(lambda q: _binom_cdf(na, n, q), a / 2)
+    to_ratio = lambda q: (1.0 - q) * dist_a / (q * dist_b)  # noqa: E731
+    lo = to_ratio(hi_p) if hi_p < 1.0 else 0.0
+    hi = to_ratio(lo_p) if lo_p > 0.0 else None
+    return float(lo), (None if hi is None else float(hi))
+
+
 def paired_ratio(
     dist_a: Sequence[float],
     count_a: Sequence[int],
@@ -119,9 +166,11 @@ def paired_ratio(
     so the interval keeps the pairing and the clustering of interventions within a flight).
 
     Returns ``{"estimate", "lo", "hi", "pairs", "interventions": [N_a, N_b], "distance_m":
-    [D_a, D_b]}``; ``lo`` and ``hi`` are None where infinite (resamples where neither arm had
-    an intervention count as a ratio of 1); ``estimate`` is None where infinite (``N_a = 0 <
-    N_b``) or undefined (no intervention in either arm).
+    [D_a, D_b], "exact": [lo, hi]}``; ``lo`` and ``hi`` are None where infinite (resamples
+    where neither arm had an intervention count as a ratio of 1); ``estimate`` is None where
+    infinite (``N_a = 0 < N_b``) or undefined (no intervention in either arm). The bootstrap
+    is degenerate when an arm has no intervention in any flight (every resample infinite);
+    ``exact`` is :func:`rate_ratio_interval` of the totals beside it, defined then too.
     """
     da, ca = np.asarray(dist_a, np.float64), np.asarray(count_a, np.float64)
     db, cb = np.asarray(dist_b, np.float64), np.asarray(count_b, np.float64)
@@ -130,6 +179,9 @@ def paired_ratio(
     totals = {
         "interventions": [int(ca.sum()), int(cb.sum())],
         "distance_m": [round(float(da.sum()), 3), round(float(db.sum()), 3)],
+        "exact": list(
+            rate_ratio_interval(da.sum(), int(ca.sum()), db.sum(), int(cb.sum()), confidence)
+        ),
     }
     if da.size == 0:
         return {"estimate": None, "lo": None, "hi": None, "pairs": 0, **totals}
