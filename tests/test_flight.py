@@ -393,15 +393,11 @@ def test_fly_script_runs_end_to_end_resumes_and_is_deterministic(tmp_path):
     assert not np.array_equal(again.score[:4], c.score)
     w2 = sim.make_world("high_density", 0, CFG)
     np.testing.assert_array_equal(w2.forest.trunk_base, world.forest.trunk_base)
-    # Run again: every flight is found finished; changing the loop re-flies what it changes.
+    # Run again: every flight is found finished.
     again = mod.main(args)
     assert again["flown_this_run"] == 0 and again["conditions"] == rows
     assert any(p["a"] == "vo+introspection" and p["b"] == "vo" for p in summary["paired"])
     assert all("failure_sites" in r for r in rows)
-    stale = mod.main(
-        args + ["--set", "loop.ttc_s=0.4", "--set", 'conditions=["exact"]']
-    )  # fmt: skip
-    assert stale["flown_this_run"] == 1
     # A new arm against this run's flights: only it is flown; the baseline's VO and exact
     # flights are summarised and paired beside it; a baseline with another loop is refused.
     new = tmp_path / "new"
@@ -415,6 +411,12 @@ def test_fly_script_runs_end_to_end_resumes_and_is_deterministic(tmp_path):
     assert any(p["a"] == "vo+introspection" and p["b"] == "vo" for p in s2["paired"])
     with pytest.raises(ValueError, match="baseline_run.*ttc_s"):
         mod.main(arm + ["--set", "loop.ttc_s=0.4"])
+    # Changing the loop re-flies what it changes (here after the baseline reads above: the
+    # exact flight is then of another loop).
+    stale = mod.main(
+        args + ["--set", "loop.ttc_s=0.4", "--set", 'conditions=["exact"]']
+    )  # fmt: skip
+    assert stale["flown_this_run"] == 1
 
 
 @pytest.mark.slow

@@ -123,7 +123,11 @@ def preset(name: str) -> OnPolicyConfig:
     2-core CPU), ``paper`` (the paper's recipe, 40 x 60 s flights per round at 320x240, 3
     rounds)."""
     check_preset(name, EXTRA_PRESETS)
+    # The hinge regressor is fitted on the training frames' fc8 (C still chosen on validation):
+    # on round 2 of the demo its validation gain was +0.07 against -0.31 for the out-of-fold
+    # fit on the 400 validation frames (docs/flight.md, the rounds); smoke keeps the recipe's.
     vo_only = lambda c: c.replace(data=c.data.replace(systems=("vo",)))  # noqa: E731
+    train_fit = lambda c: vo_only(c).replace(regressor_fit="train")  # noqa: E731
     val = fly.preset("validation").replace(
         densities=("high_density",), passive_scores=False, workers=2
     )
@@ -142,12 +146,12 @@ def preset(name: str) -> OnPolicyConfig:
     if name == "demo":
         loop = ClosedLoopConfig(duration_s=20.0)
         return OnPolicyConfig(
-            introspection=vo_only(introspection.preset("demo")),
+            introspection=train_fit(introspection.preset("demo")),
             collect=CollectConfig(loop=loop, flights=6),
             rounds=2,
             validation=val.replace(loop=val.loop.replace(duration_s=40.0)),
         )
-    icfg = vo_only(introspection.preset("paper")).replace(networks="shared")
+    icfg = train_fit(introspection.preset("paper")).replace(networks="shared")
     loop = fly.preset("paper").loop.replace(duration_s=60.0)
     return OnPolicyConfig(
         introspection=icfg,
