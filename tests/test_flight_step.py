@@ -61,7 +61,8 @@ def test_trigger_fires_only_armed_alerts_in_deliberative_flight():
         assert int(left) == max(rearm - 1, 0)
 
 
-def _run_steps(scores, depth=None, spec=SPEC, rearm=0, start_at=(0,), act=True):
+def _run_steps(scores, depth=None, spec=SPEC, rearm=0, start_at=(0,), act=True, command=np.nan,
+               expert=False):  # fmt: skip
     """flight_step over len(scores) frames of one constant map (no rendering, no pilot)."""
     depth = np.zeros((H, W), np.float32) if depth is None else depth
     lib = P.load_library(spec.planner.library)
@@ -70,7 +71,8 @@ def _run_steps(scores, depth=None, spec=SPEC, rearm=0, start_at=(0,), act=True):
     for t, sc in enumerate(scores):
         inputs = S.FlightInputs(
             jnp.asarray(depth), jnp.float32(sc), jnp.bool_(t in start_at), jnp.float32(0.5),
-            jnp.int32(rearm), jnp.bool_(act), jnp.asarray(ALL),
+            jnp.int32(rearm), jnp.bool_(act), jnp.asarray(ALL), jnp.float32(command),
+            jnp.bool_(expert),
         )  # fmt: skip
         state, log = S.flight_step_jit(state, inputs, K, lib, spec=spec)
         logs.append(jax.device_get(log))
@@ -103,6 +105,58 @@ def test_maneuver_starts_above_the_threshold_brakes_and_lasts_3_s():
     _, log = _run_steps(scores[:40], act=False)
     assert (log["mode"] == S.DELIBERATIVE).all() and not log["fired"].any()
     assert log["onset"][[5, 30]].all()
+
+
+def test_reactive_controller_reaches_its_commanded_velocity_and_holds_height():
+    """From hover: the first step's acceleration is kd * v_des clipped to max_accel; then the
+    velocity settles on v_des = speed * forward + lateral * right (height held at the
+    altitude: no climb), and the heading turns to the goal at the yaw-rate limit."""
+    c = SPEC.planner.control
+    dt = SPEC.dt
+    st = P.initial_state([0.0, 0.0, 1.8], 0.0, 0.0)
+    lat = 0.5
+    one = P.control.reactive_control_step(st, lat, 1.8, 0.0, dt, c)
+    v_des = np.array([c.speed, -lat, 0.0])  # yaw 0: forward +x, right -y (z up)
+    a = c.kd * v_des
+    a *= min(1.0, c.max_accel / np.linalg.norm(a))
+    # float32 arithmetic on O(1) values: a few ulps.
+    np.testing.assert_allclose(np.asarray(one.velocity), a * dt, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(one.position), [0, 0, 1.8] + a * dt * dt, atol=1e-6)
+    for _ in range(200):  # 10 s: kd = 3 /s leaves exp(-30) of the initial error
+        st = P.control.reactive_control_step(st, lat, 1.8, 0.0, dt, c)
+    np.testing.assert_allclose(np.asarray(st.velocity), v_des, atol=1e-5)
+    assert abs(float(st.position[2]) - 1.8) < 1e-5
+    turned = P.control.reactive_control_step(P.initial_state([0, 0, 1.8], 0.0, 1.5), 0.0, 1.8,
+                                             1.0, dt, c)  # fmt: skip
+    assert float(turned.yaw) == pytest.approx(c.max_yaw_rate * dt, rel=1e-6)
+
+
+def test_lateral_command_is_pursuits_rightward_speed():
+    """A straight path 30 degrees to the right of the heading: the carrot lies on it, so the
+    command is speed * sin(30 deg) to the right; straight ahead it is 0."""
+    c = SPEC.planner.control
+    st = P.initial_state([0.0, 0.0, 1.8], 0.0, 1.5)
+    s = np.linspace(0, 5, 50)[:, None]
+    right = np.array([np.cos(-np.pi / 6), np.sin(-np.pi / 6), 0.0])
+    cmd = P.control.lateral_command(st, np.array([0, 0, 1.8]) + s * right, c)
+    assert float(cmd) == pytest.approx(c.speed * 0.5, rel=1e-5)  # float32 trigonometry
+    ahead = P.control.lateral_command(st, np.array([0, 0, 1.8]) + s * [1.0, 0, 0], c)
+    assert abs(float(ahead)) < 1e-6
+
+
+def test_reactive_command_flies_instead_of_the_plan_and_no_maneuver_starts():
+    """A finite command flies the reactive controller even with scores above the threshold
+    (no maneuver); ``expert`` flies the plan's own lateral command; the log keeps both."""
+    scores = np.full(30, 0.9, np.float32)
+    state, log = _run_steps(scores, command=0.5)
+    assert (log["mode"] == S.DELIBERATIVE).all() and not log["fired"].any()
+    np.testing.assert_array_equal(log["command"], np.float32(0.5))
+    assert np.isfinite(log["expert_command"]).all()
+    assert float(state.mav.position[1]) < -0.1  # drifted right (-y at yaw 0)
+    _, ex = _run_steps(scores, expert=True)
+    np.testing.assert_array_equal(ex["command"], ex["expert_command"])
+    _, plain = _run_steps(np.full(3, 0.1, np.float32))
+    assert np.isnan(plain["command"]).all()
 
 
 def test_stopping_point_is_where_braking_ends():

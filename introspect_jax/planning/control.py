@@ -289,3 +289,56 @@ def choose_emergency_cloud(
     first = jnp.min(jnp.where(unseen, arc, 1e3), -1)
     free = jnp.minimum(clear, first)
     return _best_maneuver(free, paths_w[:, -1, 2], cfg, allowed, "choose_emergency_cloud")
+
+
+# The reactive policy's controller (the Ross et al. arm, introspect_jax.planning.reactive).
+
+
+def lateral_command(state: MAVState, path_w: ArrayLike, cfg: ControlConfig = ControlConfig()):
+    """The lateral command that flies ``path_w`` float (S, 3) (world frame): the camera-x
+    (right) component of pure pursuit's desired velocity ``v_des = speed * unit(carrot - p)``
+    (:func:`control_step`), m/s, positive to the right; float32 (). The expert's label of a
+    state in the reactive action space (forward speed fixed, heading held)."""
+    path_w = jnp.asarray(path_w, jnp.float32)
+    _, _, carrot = pursuit_targets(path_w, state.position, cfg.lookahead)
+    to = carrot - state.position
+    v_des = cfg.speed * to / jnp.maximum(jnp.linalg.norm(to), 1e-6)
+    right = camera_rotation(state.yaw)[:, 0]
+    return jnp.dot(v_des, right).astype(jnp.float32)
+
+
+def reactive_control_step(
+    state: MAVState,
+    lateral: ArrayLike,
+    altitude: ArrayLike,
+    goal_yaw: ArrayLike,
+    dt: float,
+    cfg: ControlConfig = ControlConfig(),
+    *,
+    k_altitude: float = 1.0,
+    max_climb: float = 0.5,
+) -> MAVState:
+    """One step of the reactive controller: forward at ``cfg.speed`` along the heading, the
+    ``lateral`` command (m/s, camera x, positive right), and a height hold; the heading turns
+    towards ``goal_yaw``.
+
+    The desired velocity is ``speed * forward + lateral * right + clip(k_altitude * (altitude -
+    z), +-max_climb) * up`` (forward and right of the level camera at the current yaw); the
+    acceleration ``kd * (v_des - v)``, clipped to ``max_accel``; the yaw rate ``k_yaw * (goal_yaw
+    - yaw)``, clipped to ``max_yaw_rate``; semi-implicit Euler and the speed limit as
+    :func:`control_step`. Returns the new :class:`MAVState`."""
+    p, v, yaw = state
+    R = camera_rotation(yaw)
+    right, fwd = R[:, 0], R[:, 2]
+    climb = jnp.clip(
+        k_altitude * (jnp.asarray(altitude, jnp.float32) - p[2]), -max_climb, max_climb
+    )
+    up = jnp.asarray([0.0, 0.0, 1.0], jnp.float32)
+    v_des = cfg.speed * fwd + jnp.asarray(lateral, jnp.float32) * right + climb * up
+    a = cfg.kd * (v_des - v)
+    a = a * jnp.minimum(1.0, cfg.max_accel / jnp.maximum(jnp.linalg.norm(a), 1e-9))
+    v = v + a * dt
+    v = v * jnp.minimum(1.0, cfg.max_speed / jnp.maximum(jnp.linalg.norm(v), 1e-9))
+    p = p + v * dt
+    rate = jnp.clip(cfg.k_yaw * _wrap(goal_yaw - yaw), -cfg.max_yaw_rate, cfg.max_yaw_rate)
+    return MAVState(p, v, _wrap(yaw + rate * dt))

@@ -50,8 +50,10 @@ from introspect_jax.introspection.online import (
 from introspect_jax.planning.memory import MemoryConfig
 from introspect_jax.sim import plots
 from introspect_jax.sim.flight import (
+    ALL_CONDITIONS,
     CONDITIONS,
     EMERGENCY,
+    REACTIVE,
     ClosedLoopConfig,
     fly_closed_loop,
     make_world,
@@ -62,6 +64,7 @@ from introspect_jax.sim.intervals import (
     failure_sites,
     paired_ratio,
 )
+from introspect_jax.sim.reactive import load_policy, policy_id
 from introspect_jax.sim.records import flight_name, read_flight, read_flights, write_flight
 from introspect_jax.world.forest import FOREST_PRESETS
 from introspect_jax.world.render import RenderConfig
@@ -86,7 +89,8 @@ class FlyConfig(Config):
     loop: ClosedLoopConfig = ClosedLoopConfig(duration_s=40.0)
     # Forest presets flown (the paper: low and high clutter density).
     densities: tuple[str, ...] = ("low_density", "high_density")
-    # Perception conditions (subset of CONDITIONS).
+    # Arms (subset of ALL_CONDITIONS: the three perception conditions, and "reactive", the
+    # image-only policy of Ross et al. 2013 from reactive_run).
     conditions: tuple[str, ...] = CONDITIONS
     # Flights per (density, condition): seeds base_seed .. base_seed + seeds - 1.
     seeds: int = 4
@@ -113,11 +117,14 @@ class FlyConfig(Config):
     # plotted with them (a new introspector's arm against an earlier run's VO and exact-depth
     # flights, without flying those again). "" = none.
     baseline_run: str = ""
+    # The reactive arm's policy folder (experiments/dagger.py's round_<r>/policy), flown when
+    # "reactive" is among the conditions.
+    reactive_run: str = ""
 
     def __post_init__(self):
-        bad = [c for c in self.conditions if c not in CONDITIONS]
+        bad = [c for c in self.conditions if c not in ALL_CONDITIONS]
         if bad or not self.conditions:
-            raise ValueError(f"FlyConfig.conditions: unknown {bad}; choose from {CONDITIONS}")
+            raise ValueError(f"FlyConfig.conditions: unknown {bad}; choose from {ALL_CONDITIONS}")
         bad = [d for d in self.densities if d not in FOREST_PRESETS]
         if bad or not self.densities:
             raise ValueError(f"FlyConfig.densities: unknown {bad}; choose from {FOREST_PRESETS}")
@@ -244,8 +251,9 @@ def _uses_introspector(cfg: FlyConfig, condition: str) -> bool:
     return condition == "vo+introspection" or (condition == "vo" and cfg.passive_scores)
 
 
-def _identity(cfg: FlyConfig, condition: str, density: str, seed: int, intro_id: str | None):
-    return {
+def _identity(cfg: FlyConfig, condition: str, density: str, seed: int, intro_id: str | None,
+              pol_id: str | None = None):  # fmt: skip
+    out = {
         "condition": condition,
         "density": density,
         "seed": int(seed),
@@ -253,6 +261,9 @@ def _identity(cfg: FlyConfig, condition: str, density: str, seed: int, intro_id:
         "introspector": intro_id if _uses_introspector(cfg, condition) else None,
         "system": cfg.system if _uses_introspector(cfg, condition) else None,
     }
+    if condition == REACTIVE:
+        out["policy"] = pol_id
+    return out
 
 
 def _fly_task(task: dict) -> dict:
@@ -264,11 +275,13 @@ def _fly_task(task: dict) -> dict:
         _introspector(cfg.introspection_run, cfg.system) if _uses_introspector(cfg, cond) else None
     )
     pos = task.get("position")
+    policy = load_policy(cfg.reactive_run, seed=seed) if cond == REACTIVE else None
     rec = fly_closed_loop(
         world,
         cfg.loop,
         cond,
         introspector=intro,
+        policy=policy,
         seed=seed,
         progress=task["progress"],
         desc=flight_name(cond, dens, seed),
@@ -302,17 +315,26 @@ def run(cfg: FlyConfig, workdir: str | os.PathLike, *, progress: bool = True) ->
     intro_id = introspector_id(cfg.introspection_run) if need_intro else None
     if need_intro and cfg.introspection_run != UNTRAINED:
         _check_introspector(cfg)
+    if REACTIVE in cfg.conditions and not cfg.reactive_run:
+        # Checked here, not in the config, so that --set order does not matter.
+        raise ValueError(
+            'FlyConfig: the "reactive" arm needs reactive_run (a policy folder of '
+            "experiments/dagger.py)"
+        )
+    pol_id = policy_id(cfg.reactive_run) if REACTIVE in cfg.conditions else None
     fdir = ensure_writable_dir(root / "flights", "workdir")
     if parallel.is_main_process():
         (root / "config.json").write_text(cfg.to_json())
     tasks, done = [], {}
     # Costly conditions first, so that the processes finish together.
-    order = sorted(cfg.conditions, key=lambda c: ("vo+introspection", "vo", "exact").index(c))
+    order = sorted(
+        cfg.conditions, key=lambda c: ("vo+introspection", "vo", "exact", REACTIVE).index(c)
+    )
     for seed in range(cfg.base_seed, cfg.base_seed + cfg.seeds):
         for dens in cfg.densities:
             for cond in order:
                 path = fdir / (flight_name(cond, dens, seed) + ".json")
-                ident = _identity(cfg, cond, dens, seed, intro_id)
+                ident = _identity(cfg, cond, dens, seed, intro_id, pol_id)
                 old = read_flight(path) if path.is_file() else None
                 if old is not None and old.get("identity") == ident:
                     done[path.stem] = old["summary"]
@@ -380,7 +402,7 @@ def _check_introspector(cfg: FlyConfig) -> None:
 
 def _flights(cfg: FlyConfig, root: Path) -> dict[tuple[str, str], list[dict]]:
     out = read_flights(root, cfg.densities, cfg.conditions, _seeds(cfg))
-    other = [c for c in CONDITIONS if c not in cfg.conditions]
+    other = [c for c in ALL_CONDITIONS if c not in cfg.conditions]
     if cfg.baseline_run and other:
         base = read_flights(cfg.baseline_run, cfg.densities, other, _seeds(cfg))
         want = {k: v for k, v in cfg.loop.to_dict().items() if k != "threshold"}
@@ -529,7 +551,13 @@ def _sites(flight: dict, radius_m: float) -> int:
     return failure_sites([i["position"] for i in flight["interventions"]], radius_m)
 
 
-PAIRS = (("vo+introspection", "vo"), ("exact", "vo"), ("exact", "vo+introspection"))
+PAIRS = (
+    ("vo+introspection", "vo"),
+    ("exact", "vo"),
+    ("exact", "vo+introspection"),
+    ("vo+introspection", REACTIVE),
+    (REACTIVE, "vo"),
+)
 
 
 def _paired(cfg: FlyConfig, root: Path) -> list[dict[str, Any]]:

@@ -70,7 +70,7 @@ from introspect_jax.planning.memory import MemoryConfig
 from introspect_jax.planning.receding import PlannerConfig, load_library
 from introspect_jax.sim.camera import FlightCamera, Frame
 from introspect_jax.sim.hazard import Obstacles
-from introspect_jax.sim.perception import ExactDepth, IncrementalVO, MapSource
+from introspect_jax.sim.perception import ExactDepth, IncrementalVO, MapSource, NoMap
 from introspect_jax.sim.pilot import Pilot
 from introspect_jax.sim.recorder import DELIBERATIVE, EMERGENCY, FlightRecord, FlightRecorder
 from introspect_jax.sim.step import (
@@ -96,6 +96,11 @@ from introspect_jax.world.render import RenderConfig
 __all__ = ["DELIBERATIVE", "EMERGENCY", "FlightRecord"]
 
 CONDITIONS = ("vo", "vo+introspection", "exact")
+# The reactive arm (Ross et al. 2013): an image-only policy's lateral command flies the vehicle
+# (introspect_jax.sim.reactive); flown by fly_flights with policies, not one of fly.py's
+# perception conditions.
+REACTIVE = "reactive"
+ALL_CONDITIONS = (*CONDITIONS, REACTIVE)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -290,9 +295,15 @@ class _Flight:
     recorder, and the vehicle's host copy (position, velocity, yaw, yaw rate)."""
 
     def __init__(self, world: World, cfg: ClosedLoopConfig, condition: str, introspector,
-                 score_fn, perception, seed, n: int):  # fmt: skip
+                 score_fn, perception, seed, n: int, policy=None):  # fmt: skip
         self.world = world
-        self.introspector = None if condition == "exact" else introspector
+        if (condition == REACTIVE) != (policy is not None):
+            raise ValueError(
+                f'fly_flights: the "{REACTIVE}" condition flies a policy, and only it '
+                f"(condition {condition!r}, policy {type(policy).__name__})"
+            )
+        self.policy = policy
+        self.introspector = None if condition in ("exact", REACTIVE) else introspector
         self.score_fn = score_fn
         self.scoring = score_fn is not None or self.introspector is not None
         if condition == "vo+introspection" and not self.scoring:
@@ -309,7 +320,11 @@ class _Flight:
             stereo=cfg.stereo,
             seed=seed,
         )
-        if perception is None:
+        if perception is None and policy is not None:
+            # The expert's labels (DAgger) come from the planner on exact depth; the policy
+            # itself never reads the map.
+            perception = ExactDepth() if policy.labelled else NoMap()
+        elif perception is None:
             K = self.camera.K
             perception = (
                 ExactDepth() if condition == "exact" else IncrementalVO(K, cfg.vo, seed=seed)
@@ -347,7 +362,9 @@ class _Flight:
         )
 
     def sense(self, t: int):
-        """Render, perceive and score frame ``t``: ``(frame, depth, info, score, start)``."""
+        """Render, perceive and score frame ``t``: ``(frame, depth, info, score, start,
+        command, expert)`` (the last two: the reactive policy's lateral command, NaN without
+        one, and whether the expert flies this frame)."""
         clock, stage = time.perf_counter, self.stage
         tic = clock()
         T = _pose(self.p, self.yaw)
@@ -369,6 +386,8 @@ class _Flight:
             depth, info = self.perception.start(frame, stereo_fn)
             if self.introspector is not None:
                 self.introspector.reset()
+            if self.policy is not None:
+                self.policy.reset()
             self.restart, self.since_start = False, 0
         else:
             depth, info = self.perception.update(frame, stereo_fn)
@@ -381,8 +400,11 @@ class _Flight:
             score = float(self.introspector.update(frame.rgb))
         else:
             score = float("nan")
+        command, expert = float("nan"), False
+        if self.policy is not None:  # the reactive policy's time counts as introspection's
+            command, expert = float(self.policy.command(frame)), bool(self.policy.expert(t))
         stage["introspection"] += clock() - tic
-        return frame, np.asarray(depth, np.float32), info, score, start
+        return frame, np.asarray(depth, np.float32), info, score, start, command, expert
 
 
 def fly_flights(
@@ -394,6 +416,7 @@ def fly_flights(
     score_fns: Sequence[Callable[[Frame], float] | None] | None = None,
     perceptions: Sequence[MapSource | None] | None = None,
     seeds: Sequence[int | None] | None = None,
+    policies: Sequence | None = None,
     num_frames: int | None = None,
     progress: bool = False,
     desc: str | None = None,
@@ -408,8 +431,10 @@ def fly_flights(
       worlds: the B :class:`World` s (:func:`make_world`).
       cfg: the :class:`ClosedLoopConfig` (one for all).
       condition: ``"vo"`` (VO map; an introspector, if given, scores passively),
-        ``"vo+introspection"`` (VO map, emergency maneuvers on alerts) or ``"exact"`` (exact
-        depth; no introspection).
+        ``"vo+introspection"`` (VO map, emergency maneuvers on alerts), ``"exact"`` (exact
+        depth; no introspection) or ``"reactive"`` (the image-only policy of ``policies``
+        flies; no map, or exact depth for the expert's labels when the policy is
+        ``labelled``).
       introspectors: per flight an :class:`~introspect_jax.introspection.online.Introspector`
         (reset here; each flight needs its own, they hold a flow history) or None; required
         for ``"vo+introspection"`` unless a score function is given.
@@ -418,6 +443,8 @@ def fly_flights(
       perceptions: per flight a map source replacing the condition's (e.g. a blind one in
         tests), or None.
       seeds: per flight the camera noise stream; None: the world's seed.
+      policies: per flight a :class:`~introspect_jax.sim.reactive.ReactivePolicy` (its own:
+        it holds the previous frame), for ``"reactive"`` only.
       num_frames: frames to fly; None: ``cfg.num_frames``.
       progress, desc, position: a tqdm bar over the flights' frames (``position`` for
         parallel workers).
@@ -429,8 +456,8 @@ def fly_flights(
     Returns:
       The B :class:`FlightRecord` s, in the order of ``worlds``.
     """
-    if condition not in CONDITIONS:
-        raise ValueError(f"fly_closed_loop: condition {condition!r} not in {CONDITIONS}")
+    if condition not in ALL_CONDITIONS:
+        raise ValueError(f"fly_closed_loop: condition {condition!r} not in {ALL_CONDITIONS}")
     b = len(worlds)
     if b < 1:
         raise ValueError("fly_flights: no worlds given")
@@ -449,8 +476,9 @@ def fly_flights(
 
     intros, fns = per(introspectors, "introspectors"), per(score_fns, "score_fns")
     percs, sds = per(perceptions, "perceptions"), per(seeds, "seeds")
+    pols = per(policies, "policies")
     flights = [
-        _Flight(w, cfg, condition, intros[i], fns[i], percs[i], sds[i], n)
+        _Flight(w, cfg, condition, intros[i], fns[i], percs[i], sds[i], n, pols[i])
         for i, w in enumerate(worlds)
     ]
     spec = step_spec(cfg, goal.pop())
@@ -485,13 +513,15 @@ def fly_flights(
             rearm=rearm,
             act=act,
             allowed=allowed,
+            command=np.asarray([s[5] for s in sensed], np.float32),
+            expert=np.asarray([s[6] for s in sensed], bool),
         )
         states, logs = flight_step_batch(states, inputs, K, lib, spec=spec)
         host = jax.device_get((states.mav, logs))
         (pos, vel, yaw), logs = host
         spent = (clock() - tic) / b
         resets = []
-        for i, (f, (frame, depth, info, score, _)) in enumerate(zip(flights, sensed, strict=True)):
+        for i, (f, (frame, depth, info, score, *_)) in enumerate(zip(flights, sensed, strict=True)):
             tic = clock()
             f.stage["planning"] += spent
             log = {k: v[i] for k, v in logs.items()}
@@ -540,6 +570,7 @@ def fly_closed_loop(
     score_fn: Callable[[Frame], float] | None = None,
     perception: MapSource | None = None,
     seed: int | None = None,
+    policy=None,
     num_frames: int | None = None,
     progress: bool = False,
     desc: str | None = None,
@@ -555,6 +586,7 @@ def fly_closed_loop(
         score_fns=[score_fn],
         perceptions=[perception],
         seeds=[seed],
+        policies=[policy],
         num_frames=num_frames,
         progress=progress,
         desc=desc,

@@ -8,6 +8,7 @@ called when needed. Ground truth (stereo or exact depth, the true pose) reaches 
 start only: its ``update`` never calls ``stereo_fn`` nor reads ``frame.depth``.
 
 * :class:`ExactDepth`: the rendered exact depth (the upper bound; no perception error).
+* :class:`NoMap`: no map at all (the reactive arm flies from the image alone).
 * :class:`IncrementalVO`: the direct monocular VO as frames arrive, a
   :class:`~introspect_jax.vo.pipeline.VOTracker` (the very code :func:`~introspect_jax.vo.
   pipeline.run_vo` loops over for the introspection dataset). ``start`` initialises the
@@ -65,6 +66,22 @@ class ExactDepth:
 
     def update(self, frame: Frame, stereo_fn: StereoFn):
         return frame.depth, {"converged": True, "lost": False, "start": False, "restart": False}
+
+
+class NoMap:
+    """No map (every pixel unknown): the reactive arm, which flies from the image alone."""
+
+    name = "none"
+
+    def start(self, frame: Frame, stereo_fn: StereoFn):
+        return np.zeros_like(frame.depth), {
+            "converged": True, "lost": False, "start": True, "restart": False,
+        }  # fmt: skip
+
+    def update(self, frame: Frame, stereo_fn: StereoFn):
+        return np.zeros_like(frame.depth), {
+            "converged": True, "lost": False, "start": False, "restart": False,
+        }  # fmt: skip
 
 
 class IncrementalVO:

@@ -16,7 +16,12 @@ import numpy as np
 from introspect_jax.sim.flight import EMERGENCY, make_world
 from introspect_jax.sim.records import load_strips
 
-_COLORS = {"vo": "#888888", "vo+introspection": "#1f77b4", "exact": "#2ca02c"}
+_COLORS = {
+    "vo": "#888888",
+    "vo+introspection": "#1f77b4",
+    "exact": "#2ca02c",
+    "reactive": "#d62728",
+}
 
 
 def plot_distance_per_intervention(summary: dict[str, Any], path: Path) -> None:

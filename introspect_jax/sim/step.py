@@ -28,6 +28,14 @@ The parts, each a pure function tested alone:
 * :func:`deliberative_step`: the receding-horizon plan (on the memory, or on the current map
   without one) and one control step along it.
 * :func:`reset_state`: the state the safety pilot hands back (hovering, deliberative).
+* the **reactive** arm (Ross et al. 2013, :mod:`introspect_jax.planning.reactive`): when the
+  input ``command`` is finite (a lateral velocity from the image-only policy) or ``expert`` is
+  set (DAgger's mixing: the expert's own command flies this frame), the vehicle flies
+  :func:`~introspect_jax.planning.control.reactive_control_step` (forward at cruise speed, the
+  lateral command, height hold, heading to the goal) instead of the plan; no maneuver starts.
+  Every frame logs the *expert's* command, :func:`~introspect_jax.planning.control.
+  lateral_command` of the plan on the memory: with exact depth as the map (DAgger's
+  labelling flights) it is the label of the visited state.
 """
 
 from __future__ import annotations
@@ -51,6 +59,8 @@ from introspect_jax.planning.control import (
     control_step,
     emergency_paths,
     emergency_paths_world,
+    lateral_command,
+    reactive_control_step,
     stopping_point,
 )
 from introspect_jax.planning.memory import (
@@ -126,9 +136,11 @@ class FlightInputs(NamedTuple):
     perception (re)started at this frame; threshold float32 () the alert threshold; rearm
     int32 () frames the trigger stays disarmed after a maneuver or a (re)start; act bool ()
     whether alerts start maneuvers (the ``"vo+introspection"`` condition); allowed bool (8,)
-    the maneuvers that may be chosen (:func:`maneuver_mask`). The last four are the flight's
-    constants: inputs rather than compile-time settings, so that every condition and maneuver
-    set runs one compiled step."""
+    the maneuvers that may be chosen (:func:`maneuver_mask`); command float32 () the reactive
+    policy's lateral command, m/s, camera x (NaN: not the reactive arm); expert bool () the
+    expert's own command flies this frame (DAgger's mixing). threshold, rearm, act and allowed
+    are the flight's constants: inputs rather than compile-time settings, so that every
+    condition and maneuver set runs one compiled step."""
 
     depth: jax.Array
     score: jax.Array
@@ -137,6 +149,8 @@ class FlightInputs(NamedTuple):
     rearm: jax.Array
     act: jax.Array
     allowed: jax.Array
+    command: jax.Array = np.float32(np.nan)
+    expert: jax.Array = np.bool_(False)
 
 
 def maneuver_mask(names: tuple[str, ...] = EMERGENCY_NAMES) -> np.ndarray:
@@ -282,7 +296,9 @@ def flight_step(
       maneuver flown (-1 in deliberative flight), ``braking`` bool (), ``segment`` float32 ()
       metres flown, ``yaw_rate`` float32 () rad/s, ``cloud_points`` int32 () points in the
       memory, ``unseen_best`` bool () the chosen path enters unseen space, ``unseen_paths``
-      int32 () library paths that do.
+      int32 () library paths that do, ``expert_command`` float32 () the plan's lateral command
+      (the reactive arm's label), ``command`` float32 () the lateral command flown (NaN
+      outside the reactive arm).
     """
     K = jnp.asarray(K, jnp.float32)
     depth = jnp.asarray(inputs.depth, jnp.float32)
@@ -301,7 +317,10 @@ def flight_step(
             collision=spec.planner.collision,
         )
     state = state._replace(cloud=cloud)
-    act = jnp.asarray(inputs.act, bool)
+    command = jnp.asarray(inputs.command, jnp.float32)
+    expert = jnp.asarray(inputs.expert, bool)
+    reactive = jnp.isfinite(command) | expert
+    act = jnp.asarray(inputs.act, bool) & ~reactive
     trig, rearm_left = trigger(
         inputs.score, inputs.threshold, state.prev_alert, state.mode, rearm_left, act
     )
@@ -317,7 +336,18 @@ def flight_step(
     emergency = state.mode == EMERGENCY
     em_mav, still_braking = maneuver_step(state, spec)
     de_mav, res = deliberative_step(state, depth, K, lib, spec)
+    expert_command = lateral_command(state.mav, res["path_w"], spec.planner.control)
+    flown = jnp.where(expert, expert_command, command)
+    re_mav = reactive_control_step(
+        state.mav,
+        jnp.where(reactive, flown, 0.0),
+        spec.altitude,
+        spec.planner.goal_yaw,
+        spec.dt,
+        spec.planner.control,
+    )
     mav = jax.tree.map(lambda a, b: jnp.where(emergency, a, b), em_mav, de_mav)
+    mav = jax.tree.map(lambda a, b: jnp.where(reactive, a, b), re_mav, mav)
     em_left = jnp.where(emergency, state.em_left - 1, state.em_left)
     done = emergency & (em_left == 0)
     new = state._replace(
@@ -343,6 +373,8 @@ def flight_step(
         "cloud_points": jnp.sum(cloud.valid).astype(jnp.int32),
         "unseen_best": ~emergency & res["unseen"][res["best"]],
         "unseen_paths": jnp.sum(res["unseen"]).astype(jnp.int32),
+        "expert_command": expert_command,
+        "command": jnp.where(reactive, flown, jnp.nan).astype(jnp.float32),
     }
     return new, log
 
