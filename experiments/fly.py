@@ -1,6 +1,6 @@
 """Closed-loop flights with and without introspection: distance per intervention (paper §V-C).
 
-    python experiments/fly.py                                    # demo: about 20 CPU minutes
+    python experiments/fly.py                                    # demo: under 20 CPU minutes
     python experiments/fly.py --config smoke --workdir /tmp/fly  # seconds (untrained network)
     python experiments/fly.py --config paper --introspection-run checkpoints/introspection/paper
     python experiments/fly.py --set seeds=5 --set loop.threshold=0.7

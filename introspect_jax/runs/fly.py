@@ -146,7 +146,7 @@ EXTRA_PRESETS = ("validation", "eval")
 
 
 def preset(name: str) -> FlyConfig:
-    """``smoke`` (a test's seconds: one density), ``demo`` (about 20 minutes on a 2-core CPU), ``validation``
+    """``smoke`` (a test's seconds: one density), ``demo`` (under 20 minutes on a 2-core CPU), ``validation``
     (the flights every choice of the loop is made on: 4 seeds from :data:`VALIDATION_SEED` x
     40 s per density and arm), ``eval`` (the test protocol: 12 seeds x 60 s per density and arm,
     seeds 0-11, disjoint from the validation seeds), ``paper``."""
@@ -176,10 +176,11 @@ def preset(name: str) -> FlyConfig:
             workers=1,
         )
     if name == "demo":
-        # 4 seeds x 30 s x 2 densities x 3 conditions = 14400 frames (about 180 m of flight
-        # per condition); about 80 ms per VO frame, 110 with introspection and 30 per exact
-        # frame (benchmarks/flight.py), two processes on two cores.
-        return FlyConfig(loop=ClosedLoopConfig(duration_s=30.0), seeds=4, workers=2)
+        # 4 seeds x 25 s x 2 densities x 3 conditions = 12000 frames (about 300 m of flight
+        # per condition). Two processes on two cores: on a 2-core AMD EPYC about 200 ms per VO
+        # frame, 205 with introspection and 60 per exact frame; 4 x 30 s took 20 min 43 s
+        # there, over the 20-minute aim (docs/results.md).
+        return FlyConfig(loop=ClosedLoopConfig(duration_s=25.0), seeds=4, workers=2)
     return FlyConfig(
         loop=ClosedLoopConfig(image_size=(320, 240), duration_s=300.0),
         seeds=10,
