@@ -38,6 +38,11 @@ each flight of a batch in lockstep:
 
 Nothing but the pilot's reset refreshes a map by stereo (not a maneuver, not an alert).
 
+The ``"reactive"`` condition (Ross et al. 2013's baseline, :mod:`introspect_jax.sim.reactive`)
+replaces steps 2-3: no map (or exact depth only for the expert's labels in DAgger's flights)
+and no introspector; the policy's lateral command from the frame alone flies the step's
+reactive controller.
+
 The vehicle's pose used by the planner, its memory and the controller is the true one (the
 paper's MAV has a separate downward-looking camera for its pose); the VO's own pose estimate
 only carries its map, so a VO failure corrupts the map the planner sees, as on the real system.
