@@ -5,48 +5,22 @@ Every flight uses the smoke loop (64x48 frames) and the smoke features (60x48, 2
 so the renderer, the features and the flight step compile once for the module.
 """
 
-import importlib.util
 import json
 import pathlib
 
 import numpy as np
 import pytest
+from test_experiments import _load
+from test_flight import _forest
 
 from introspect_jax import sim
 from introspect_jax.artifacts import ArtifactError, MissingArtifactError
 from introspect_jax.planning import reactive as R
 from introspect_jax.runs import dagger as DG
 from introspect_jax.sim.reactive import ReactivePolicy, load_policy, save_policy
-from introspect_jax.world.forest import Forest, ForestConfig
+from introspect_jax.world.forest import ForestConfig
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
 CFG = DG.preset("smoke")
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def _forest(trees, radius=0.2) -> Forest:
-    """Vertical trunks at ``trees`` [(x, y)], crowns high above, no bushes."""
-    n = len(trees)
-    f32 = lambda a, shape: np.asarray(a, np.float32).reshape(shape)  # noqa: E731
-    return Forest(
-        trunk_base=f32([(x, y, 0.0) for x, y in trees], (n, 3)),
-        trunk_axis=f32([(0.0, 0.0, 1.0)] * n, (n, 3)),
-        trunk_radius=f32([radius] * n, (n,)),
-        trunk_height=f32([9.0] * n, (n,)),
-        crown_center=f32([(x, y, 8.0) for x, y in trees], (n, 3)),
-        crown_axes=f32([(2.0, 2.0, 2.0)] * n, (n, 3)),
-        bush_center=np.zeros((0, 3), np.float32),
-        bush_axes=np.zeros((0, 3), np.float32),
-        tree_tint=np.ones((n, 3), np.float32),
-        bush_tint=np.zeros((0, 3), np.float32),
-        sun_dir=np.array([0.3, 0.2, 0.93], np.float32),
-    )
 
 
 # ----------------------------------------------------------------------------- policy files
