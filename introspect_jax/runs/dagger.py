@@ -61,6 +61,7 @@ from introspect_jax.runs import fly
 from introspect_jax.sim.flight import REACTIVE, ClosedLoopConfig, fly_flights, make_world
 from introspect_jax.sim.intervals import failure_sites
 from introspect_jax.sim.reactive import ReactivePolicy, load_policy, policy_id, save_policy
+from introspect_jax.sim.records import read_flight
 from introspect_jax.world.forest import FOREST_PRESETS
 
 DAGGER_SEED = 3000
@@ -179,13 +180,6 @@ def _identity(cfg: DaggerConfig, kind: str, density: str, seed: int, beta: float
     }
 
 
-def _read_json(path: Path) -> dict | None:
-    try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def _flight_task(task: dict) -> dict:
     """One labelled flight (in a worker process, or this one): writes its frames' data
     (``.npz``) and its record (``.json``); returns the record."""
@@ -250,7 +244,7 @@ def _tasks(cfg: DaggerConfig, folder: Path, kind: str, worlds: list[tuple[str, i
         name = f"{density}_s{seed}"
         path = folder / f"{name}.json"
         ident = _identity(cfg, kind, density, seed, beta, pid, duration_s)
-        old = _read_json(path)
+        old = read_flight(path)
         if old is not None and old.get("identity") == ident and path.with_suffix(".npz").is_file():
             done.append(old)
             continue
