@@ -26,12 +26,20 @@ more than one task); on CPU the collectives go through gloo. Host-side work that
 is split with :func:`process_share` (every process its own items, no file written twice) and
 joined with :func:`barrier`; :func:`is_main_process` writes logs and outputs.
 
+Worker processes on one host (the flights' pools: ``fly.py``, ``dagger.py``, the collection
+flights) are started inside :func:`worker_threads`: where the CPUs do not exceed the workers,
+each worker's XLA, BLAS and OpenCV run single-threaded. Measured on a 2-core AMD EPYC, two
+concurrent VO flights at 160x120: 159 ms a frame each with the default thread pools (every
+process spreads each op over both cores, so four threads contend for two), 120 ms with one
+thread each (docs/flight.md#cost).
+
 Every function here works unchanged in a single process (1 or N devices): there the mesh is
 the local devices, the share is everything, and the barrier and gathers return at once.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections.abc import Sequence
@@ -209,6 +217,45 @@ def process_share(
             raise ValueError(f"process_share: the number of items must be >= 0, got {items}")
         return list(range(p, int(items), n))
     return list(items)[p::n]
+
+
+# Environment of spawned workers when each has at most one CPU of its own.
+SINGLE_THREAD_ENV = {
+    "OMP_NUM_THREADS": "1",
+    "OPENBLAS_NUM_THREADS": "1",
+    "MKL_NUM_THREADS": "1",
+    "OPENCV_FOR_THREADS_NUM": "1",
+}
+SINGLE_THREAD_XLA_FLAG = "--xla_cpu_multi_thread_eigen=false"
+
+
+@contextlib.contextmanager
+def worker_threads(workers: int, cpus: int | None = None):
+    """Worker processes spawned inside this block each run single-threaded (XLA's Eigen
+    pool off, BLAS and OpenCV one thread) when ``cpus // workers <= 1`` (``cpus``: this
+    host's, by default); otherwise nothing changes. The variables are set in this process's
+    environment, which spawned children copy when they start, and restored on exit; this
+    process's own JAX backend, already started or started later, is not affected (XLA reads
+    ``XLA_FLAGS`` once, when it starts). Variables the user set are kept; the XLA flag is
+    appended to theirs."""
+    cpus = (os.cpu_count() or 1) if cpus is None else cpus
+    if workers <= 1 or cpus // workers > 1:
+        yield
+        return
+    saved = {k: os.environ.get(k) for k in (*SINGLE_THREAD_ENV, "XLA_FLAGS")}
+    try:
+        for k, v in SINGLE_THREAD_ENV.items():
+            os.environ.setdefault(k, v)
+        flags = os.environ.get("XLA_FLAGS", "")
+        if "xla_cpu_multi_thread_eigen" not in flags:
+            os.environ["XLA_FLAGS"] = f"{flags} {SINGLE_THREAD_XLA_FLAG}".strip()
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 # ---------------------------------------------------------------------------------------------

@@ -323,3 +323,29 @@ def test_two_processes_extract_the_store_one_process_extracts(tmp_path):
     # Byte for byte: each video is extracted by the same program on the same frames, and the
     # files are quantised JPEGs of identical flows (a rounding difference would show here).
     assert [k for k in want if got[k] != want[k]] == []  # byte for byte
+
+
+def test_worker_threads_single_threads_spawned_workers_only_when_cpus_are_short(monkeypatch):
+    keys = (*parallel.SINGLE_THREAD_ENV, "XLA_FLAGS")
+    for k in keys:
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/x")
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's own setting is kept
+    with parallel.worker_threads(2, cpus=2):
+        assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/tmp/x --xla_cpu_multi_thread_eigen=false"
+        assert os.environ["OMP_NUM_THREADS"] == "3"
+        assert os.environ["OPENCV_FOR_THREADS_NUM"] == "1"
+        # What a spawned child sees (it copies the environment when it starts).
+        out = subprocess.run(
+            [sys.executable, "-c", "import os; print(os.environ['XLA_FLAGS'])"],
+            capture_output=True, text=True, check=True,
+        )  # fmt: skip
+        assert "--xla_cpu_multi_thread_eigen=false" in out.stdout
+    assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/tmp/x"
+    assert os.environ["OMP_NUM_THREADS"] == "3"
+    assert "OPENCV_FOR_THREADS_NUM" not in os.environ
+    # Enough CPUs for each worker, or one worker: nothing changes.
+    for workers, cpus in ((2, 4), (1, 1)):
+        with parallel.worker_threads(workers, cpus=cpus):
+            assert os.environ["XLA_FLAGS"] == "--xla_dump_to=/tmp/x"
+            assert "OPENCV_FOR_THREADS_NUM" not in os.environ

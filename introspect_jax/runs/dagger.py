@@ -55,6 +55,7 @@ from typing import Any, ClassVar
 import numpy as np
 import tqdm
 
+from introspect_jax import parallel
 from introspect_jax.configs import Config, check_preset
 from introspect_jax.planning import reactive as R
 from introspect_jax.runs import fly
@@ -317,7 +318,8 @@ def run(cfg: DaggerConfig, workdir: str | os.PathLike, *, progress: bool = True)
     vloop = cfg.validation_duration_s
     radius = fly.FlyConfig().site_radius_m
     ctx = multiprocessing.get_context("spawn")
-    pool = ctx.Pool(cfg.workers) if cfg.workers > 1 else None
+    with parallel.worker_threads(cfg.workers):
+        pool = ctx.Pool(cfg.workers) if cfg.workers > 1 else None
     try:
         # The expert's validation flights: its own action-space quality, and round 0's
         # validation labels.

@@ -34,6 +34,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from introspect_jax import parallel
 from introspect_jax.configs import Config
 from introspect_jax.data.formats import SequenceWriter, is_complete
 from introspect_jax.sim.flight import CONDITIONS, ClosedLoopConfig, World, fly_flights, make_world
@@ -311,7 +312,9 @@ def collect(
         import tqdm
 
         ctx = multiprocessing.get_context("spawn")
-        with ctx.Pool(min(workers, len(tasks))) as pool:
+        with parallel.worker_threads(min(workers, len(tasks))):
+            pool = ctx.Pool(min(workers, len(tasks)))
+        with pool:
             results = list(
                 tqdm.tqdm(
                     pool.imap(_collect_task, tasks),
