@@ -324,6 +324,13 @@ def test_paired_ratio_keeps_the_pairs():
     assert inf["estimate"] is None and inf["hi"] is None and inf["lo"] >= 1.0
     with pytest.raises(ValueError, match="one entry per pair"):
         intervals.paired_ratio([1.0], [1], [1.0, 2.0], [1, 1])
+    # The table: an undefined ratio (0 vs 0) prints no estimate and no interval.
+    none = intervals.paired_ratio([50.0], [0], [40.0], [0], resamples=10)
+    pairs = [{"density": "low_density", "a": "exact", "b": "vo", "ratio": none},
+             {"density": "low_density", "a": "vo+introspection", "b": "vo", "ratio": inf}]  # fmt: skip
+    rows = E.table({"conditions": [], "paired": pairs}).splitlines()[-2:]
+    assert rows[0] == "| low_density | exact / vo | 1 | - | - | - |"
+    assert rows[1].startswith("| low_density | vo+introspection / vo | 2 | inf | [")
 
 
 @pytest.mark.parametrize("na, nb", [(0, 10), (3, 7), (5, 5), (9, 1), (4, 0), (1, 1)])

@@ -652,9 +652,12 @@ def table(summary: dict[str, Any]) -> str:
             est = inf(r["estimate"]) if r["estimate"] is not None or (na == 0 and nb) else "-"
             ex = r.get("exact") or [None, None]
             exact = "-" if ex[0] is None else f"[{ex[0]:.2f}, {inf(ex[1])}]"
+            # Neither arm had an intervention: the ratio is undefined, and so is its interval
+            # (every resample counts 1, the bootstrap's convention for "no difference seen").
+            boot = "-" if na == 0 and nb == 0 else f"[{inf(r['lo'])}, {inf(r['hi'])}]"
             out += (
                 f"| {p['density']} | {p['a']} / {p['b']} | {r['pairs']} | {est} "
-                f"| [{inf(r['lo'])}, {inf(r['hi'])}] | {exact} |\n"
+                f"| {boot} | {exact} |\n"
             )
     return out
 
