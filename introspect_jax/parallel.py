@@ -29,9 +29,9 @@ joined with :func:`barrier`; :func:`is_main_process` writes logs and outputs.
 Worker processes on one host (the flights' pools: ``fly.py``, ``dagger.py``, the collection
 flights) are started inside :func:`worker_threads`: where the CPUs do not exceed the workers,
 each worker's XLA, BLAS and OpenCV run single-threaded. Measured on a 2-core AMD EPYC, two
-concurrent VO flights at 160x120: 159 ms a frame each with the default thread pools (every
-process spreads each op over both cores, so four threads contend for two), 120 ms with one
-thread each (docs/flight.md#cost).
+concurrent VO flights at 160x120, interleaved: 105-115 ms a frame each with the default thread
+pools (every process spreads each op over both cores, so four threads contend for two), 95-101
+ms with one thread each (docs/flight.md#cost).
 
 Every function here works unchanged in a single process (1 or N devices): there the mesh is
 the local devices, the share is everything, and the barrier and gathers return at once.
