@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import multiprocessing
 import os
 from collections.abc import Sequence
 from typing import Any, TypeVar
@@ -256,6 +257,14 @@ def worker_threads(workers: int, cpus: int | None = None):
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+def spawn_pool(workers: int, initializer=None):
+    """A ``multiprocessing`` pool of ``workers`` spawned (not forked: forking a process that
+    runs JAX threads is unsafe) processes, started inside :func:`worker_threads`."""
+    ctx = multiprocessing.get_context("spawn")
+    with worker_threads(workers):
+        return ctx.Pool(workers, initializer=initializer)
 
 
 # ---------------------------------------------------------------------------------------------

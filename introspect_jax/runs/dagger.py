@@ -46,7 +46,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import multiprocessing
 import os
 import time
 from pathlib import Path
@@ -317,9 +316,7 @@ def run(cfg: DaggerConfig, workdir: str | os.PathLike, *, progress: bool = True)
     (root / "config.json").write_text(cfg.to_json())
     vloop = cfg.validation_duration_s
     radius = fly.FlyConfig().site_radius_m
-    ctx = multiprocessing.get_context("spawn")
-    with parallel.worker_threads(cfg.workers):
-        pool = ctx.Pool(cfg.workers) if cfg.workers > 1 else None
+    pool = parallel.spawn_pool(cfg.workers) if cfg.workers > 1 else None
     try:
         # The expert's validation flights: its own action-space quality, and round 0's
         # validation labels.

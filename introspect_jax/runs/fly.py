@@ -362,10 +362,7 @@ def run(cfg: FlyConfig, workdir: str | os.PathLike, *, progress: bool = True) ->
             r = _fly_task(task)
             done[r["name"]] = r["summary"]
     else:
-        ctx = multiprocessing.get_context("spawn")
-        with parallel.worker_threads(workers):
-            pool = ctx.Pool(workers, initializer=_worker_init)
-        with pool:
+        with parallel.spawn_pool(workers, initializer=_worker_init) as pool:
             results = pool.imap_unordered(_pool_task, tasks)
             for r in tqdm.tqdm(
                 results, total=len(tasks), desc="flights", position=0, disable=not progress

@@ -279,8 +279,6 @@ def collect(
         frames (required by ``"vo+introspection"``: its alerts start the maneuvers), for
         ``system``; its weight file's hash is part of the settings (another model: flown again).
     """
-    import multiprocessing
-
     from introspect_jax.introspection.online import INTROSPECTOR_FILE
 
     if cfg.condition == "vo+introspection" and not introspection_run:
@@ -311,10 +309,7 @@ def collect(
     else:
         import tqdm
 
-        ctx = multiprocessing.get_context("spawn")
-        with parallel.worker_threads(min(workers, len(tasks))):
-            pool = ctx.Pool(min(workers, len(tasks)))
-        with pool:
+        with parallel.spawn_pool(min(workers, len(tasks))) as pool:
             results = list(
                 tqdm.tqdm(
                     pool.imap(_collect_task, tasks),
