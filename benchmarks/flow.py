@@ -32,6 +32,15 @@ after a warm-up (compilation excluded), wall clock, this machine.
   python benchmarks/flow.py --contrib-path /tmp/cvcontrib --image docs/images/flow_pairs.png
   python benchmarks/flow.py --sweep               # TV-L1 settings, EPE vs time (defaults)
   python benchmarks/flow.py --only-middlebury     # the real Middlebury pairs alone
+  python benchmarks/flow.py --frontier --image docs/images/flow_frontier.png
+                                                  # TV-L1 speed-accuracy frontier, Middlebury
+
+Frontier (``--frontier``): ours on the four real Middlebury pairs over a grid of the settings
+that trade time for accuracy (scale step x warps x iterations per warp, with the pyramid as
+deep as ``min_size`` allows, and the depth of the pyramid at the default step), each setting's
+mean EPE against its mean time per pair, DIS medium and Farneback timed in the same run; the
+Pareto front is printed and, with ``--image``, plotted. The settings are chosen on these four
+pairs, the only real pairs with ground truth here: there is no held-out set behind the choice.
 """
 
 from __future__ import annotations
@@ -48,10 +57,11 @@ from pathlib import Path
 import cv2
 import jax
 import numpy as np
+from tqdm import tqdm
 
 from introspect_jax.flow.classic import dis_flow, farneback_flow
 from introspect_jax.flow.codec import read_flo
-from introspect_jax.flow.tv_l1 import TVL1Config, tvl1, tvl1_batch
+from introspect_jax.flow.tv_l1 import TVL1Config, pyramid_shapes, tvl1, tvl1_batch
 from introspect_jax.flow.viz import flow_to_rgb
 from introspect_jax.image import rgb_to_grey
 
@@ -418,6 +428,142 @@ def sweep(pairs, repeats, extra=()):
     print_table(rows, pairs)
 
 
+FRONTIER_STEPS = (0.5, 0.65, 0.8)
+FRONTIER_WARPS = (1, 2, 3, 5, 8)
+FRONTIER_ITERATIONS = (5, 10, 20)
+FRONTIER_LEVELS = (2, 3, 4)  # at the default scale step, warps and iterations
+
+
+def frontier_settings() -> list[tuple[str, TVL1Config]]:
+    """The frontier's grid: ``(label, config)``, the defaults first."""
+    base = TVL1Config()
+    out = [("defaults", base)]
+    for step in FRONTIER_STEPS:
+        for warps in FRONTIER_WARPS:
+            for it in FRONTIER_ITERATIONS:
+                c = base.replace(scale_step=step, warps=warps, iterations=it, nscales=64)
+                out.append((f"step {step}, {warps} warps, {it} it", c))
+    for levels in FRONTIER_LEVELS:
+        out.append((f"{levels} levels", base.replace(nscales=levels)))
+    return out
+
+
+def pareto(points: list[tuple[float, float]]) -> list[int]:
+    """Indices of the (time, error) points no other point beats in both, by increasing time."""
+    order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
+    front, best = [], np.inf
+    for i in order:
+        if points[i][1] < best:
+            front.append(i)
+            best = points[i][1]
+    return front
+
+
+def frontier(folder, repeats: int, image: str | None = None) -> dict | None:
+    """TV-L1 on the Middlebury pairs over :func:`frontier_settings`; prints the table and the
+    Pareto front, plots it to ``image``; returns the figures."""
+    pairs = middlebury_pairs(folder)
+    if not pairs:
+        print(f"\n(Middlebury pairs not found under {folder}: frontier skipped)")
+        return None
+
+    def measure(fn):
+        epes, times = [], []
+        for p in pairs:
+            flow, t = _timed(fn, p["f0"], p["f1"], repeats)
+            epes.append(float(np.linalg.norm(flow - p["gt"], axis=-1)[p["known"]].mean()))
+            times.append(t)
+        return float(np.mean(epes)), 1e3 * float(np.mean(times))
+
+    peers = {"OpenCV DIS medium": measure(dis_flow), "OpenCV Farneback": measure(farneback_flow)}
+    settings = frontier_settings()
+    print(
+        f"\nTV-L1 frontier on the Middlebury pairs ({len(settings)} settings; mean EPE px over "
+        f"the known pixels of the {len(pairs)} pairs, ms per pair = mean of the pairs' medians "
+        f"of {repeats} runs, compilation excluded)"
+    )
+    rows = []
+    for label, cfg in tqdm(settings, desc="frontier", unit="setting"):
+        e, ms = measure(ours_fn(cfg))
+        levels = max(len(pyramid_shapes(*p["f0"].shape, cfg)) for p in pairs)
+        rows.append(dict(label=label, epe=e, ms=ms, levels=levels, config=cfg.to_dict()))
+    dis_e, dis_ms = peers["OpenCV DIS medium"]
+    print("| setting | levels | mean EPE | ms / pair | EPE / DIS | time / DIS |")
+    print("|---|--:|--:|--:|--:|--:|")
+    for label, (e, ms) in peers.items():
+        print(f"| {label} | | {e:.3f} | {ms:.1f} | {e / dis_e:.2f} | {ms / dis_ms:.2f} |")
+    for r in rows:
+        print(
+            f"| {r['label']} | {r['levels']} | {r['epe']:.3f} | {r['ms']:.1f} | "
+            f"{r['epe'] / dis_e:.2f} | {r['ms'] / dis_ms:.2f} |"
+        )
+    front = pareto([(r["ms"], r["epe"]) for r in rows])
+    print("\nPareto front (no setting is both faster and more accurate):")
+    print("| setting | mean EPE | ms / pair | EPE / DIS | time / DIS |")
+    print("|---|--:|--:|--:|--:|")
+    for i in front:
+        r = rows[i]
+        print(
+            f"| {r['label']} | {r['epe']:.3f} | {r['ms']:.1f} | {r['epe'] / dis_e:.2f} | "
+            f"{r['ms'] / dis_ms:.2f} |"
+        )
+    # The issue's two targets, against DIS measured in this run.
+    for name, epe_max, time_max in (
+        ("accurate (EPE <= 0.85 x DIS at <= 3 x its time)", 0.85 * dis_e, 3.0 * dis_ms),
+        ("fast (EPE <= DIS at <= 1.5 x its time)", dis_e, 1.5 * dis_ms),
+    ):
+        ok = [r for r in rows if r["epe"] <= epe_max and r["ms"] <= time_max]
+        best = min(ok, key=lambda r: r["ms"])["label"] if ok else "none"
+        print(f"target {name}: {len(ok)} settings meet it; fastest: {best}")
+    if image:
+        _plot_frontier(rows, front, peers, image)
+    return {"peers": {k: dict(epe=e, ms=ms) for k, (e, ms) in peers.items()}, "settings": rows}
+
+
+def _plot_frontier(rows, front, peers, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.8), dpi=110)
+    colours = {step: c for step, c in zip(FRONTIER_STEPS, ("C0", "C1", "C2"), strict=True)}
+    for step, c in colours.items():
+        sel = [r for r in rows if r["config"]["scale_step"] == step and "warps" in r["label"]]
+        for warps, marker in zip(FRONTIER_WARPS, "v^so*", strict=True):
+            pts = [r for r in sel if r["config"]["warps"] == warps]
+            ax.scatter(
+                [r["ms"] for r in pts],
+                [r["epe"] for r in pts],
+                c=c,
+                marker=marker,
+                s=22,
+                alpha=0.8,
+                label=f"step {step}" if warps == FRONTIER_WARPS[0] else None,
+            )
+    lv = [r for r in rows if r["label"].endswith("levels")]
+    ax.scatter([r["ms"] for r in lv], [r["epe"] for r in lv], c="grey", marker="x", label="levels")
+    d = rows[0]
+    ax.scatter([d["ms"]], [d["epe"]], s=110, facecolors="none", edgecolors="k", label="defaults")
+    ax.plot([rows[i]["ms"] for i in front], [rows[i]["epe"] for i in front], "k-", lw=0.8)
+    dis_e, dis_ms = peers["OpenCV DIS medium"]
+    for (name, (e, ms)), m in zip(peers.items(), ("D", "P"), strict=True):
+        ax.scatter([ms], [e], c="red", marker=m, s=50, label=name)
+    ax.add_patch(plt.Rectangle((0, 0), 3 * dis_ms, 0.85 * dis_e, color="green", alpha=0.08, lw=0))
+    ax.add_patch(plt.Rectangle((0, 0), 1.5 * dis_ms, dis_e, color="blue", alpha=0.06, lw=0))
+    ax.set_xscale("log")
+    ax.set_xlabel("ms per pair (this machine)")
+    ax.set_ylabel("mean EPE, px (Middlebury, 4 pairs)")
+    top = min(1.0, max(r["epe"] for r in rows) * 1.05)
+    ax.set_ylim(0.8 * min(min(r["epe"] for r in rows), 0.85 * dis_e), top)
+    ax.set_title("TV-L1 speed-accuracy (markers: 1/2/3/5/8 warps); boxes: the targets")
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    print(f"wrote {path}")
+
+
 def save_image(pairs, rows, path):
     """One row per pair: frame 0, ground truth, then each method's flow (same colour scale)."""
     tiles = []
@@ -451,6 +597,11 @@ def main(argv=None):
     p.add_argument("--no-batch", action="store_true", help="skip the batched throughput")
     p.add_argument("--sweep", action="store_true", help="TV-L1 settings table instead")
     p.add_argument(
+        "--frontier",
+        action="store_true",
+        help="TV-L1 speed-accuracy frontier on the Middlebury pairs (--image: its plot)",
+    )
+    p.add_argument(
         "--variant",
         action="append",
         default=[],
@@ -471,6 +622,11 @@ def main(argv=None):
         f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPU cores, "
         f"OpenCV {cv2.__version__}, {W}x{H}"
     )
+    if args.frontier:
+        figures = frontier(args.middlebury, args.repeats, args.image)
+        if args.json and figures is not None:
+            Path(args.json).write_text(json.dumps({"frontier": figures}, indent=1))
+        return
     if args.only_middlebury:
         figures = middlebury_table(args.middlebury, args.repeats)
         if args.json and figures is not None:

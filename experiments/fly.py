@@ -6,6 +6,8 @@
     python experiments/fly.py --set seeds=5 --set loop.threshold=0.7
     python experiments/fly.py --config validation               # where the loop's choices are made
     python experiments/fly.py --config eval                     # the test protocol (12 x 60 s)
+    python experiments/fly.py --merge dense/flights.json low/flights.json --workdir both
+                                     # one table and Fig. 6 from runs flown a density at a time
 
 Flies the simulated MAV at 1.5 m/s through low- and high-density forests, several seeds each,
 under three perception conditions: the direct VO's map ("vo"), the same with the online
@@ -37,7 +39,16 @@ def main(argv: list[str] | None = None) -> dict:
         help="train_introspection.py run folder (overrides the config's introspection_run)",
     )
     parser.add_argument("--workers", type=int, default=None, help="processes flying flights")
+    parser.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="FLIGHTS_JSON",
+        help="fly nothing: merge these flights.json into --workdir's, with its table and Fig. 6",
+    )
     args, cfg, workdir = setup(parser, argv, fly.Config, fly.preset, "fly")
+    if args.merge:
+        return _merge(parser, args.merge, workdir)
     if args.introspection_run is not None:
         cfg = cfg.replace(introspection_run=args.introspection_run)
     if args.workers is not None:
@@ -56,6 +67,16 @@ def main(argv: list[str] | None = None) -> dict:
         file=sys.stderr,
     )
     return summary
+
+
+def _merge(parser, paths: list[str], workdir) -> dict:
+    try:
+        merged = fly.merge_run(paths, workdir)
+    except (OSError, ValueError) as e:
+        parser.error(f"--merge: {e}")
+    print(fly.table(merged))
+    print(f"wrote {workdir}/flights.json and distance_per_intervention.png", file=sys.stderr)
+    return merged
 
 
 if __name__ == "__main__":

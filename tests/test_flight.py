@@ -333,6 +333,55 @@ def test_paired_ratio_keeps_the_pairs():
     assert rows[1].startswith("| low_density | vo+introspection / vo | 2 | inf | [")
 
 
+def test_summaries_flown_a_density_at_a_time_merge_into_one_table_and_figure(tmp_path):
+    spec = importlib.util.spec_from_file_location("fly", ROOT / "experiments" / "fly.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+
+    def cell(density, condition, n):
+        dpi = {"estimate": 100.0 / n if n else None, "lo": 10.0, "hi": None if not n else 900.0}
+        return {"density": density, "condition": condition, "flights": 2, "distance_m": 100.0,
+                "interventions": n, "distance_per_intervention_m": dpi,
+                "bootstrap_interval_m": [5.0, None], "failure_sites": n, "alerts_per_100m": None,
+                "emergency_time_fraction": 0.0, "interventions_alerted_before": None,
+                "score_auroc_before_intervention": None}  # fmt: skip
+
+    def summary(density, threshold=0.66):
+        pair = {"density": density, "a": "exact", "b": "vo", "ratio": {
+            "estimate": None, "lo": 1.2, "hi": None, "pairs": 2, "interventions": [0, 3],
+            "exact": [0.9, None]}}  # fmt: skip
+        return {"interval": "95 %", "threshold": threshold, "introspection_run": "r",
+                "conditions": [cell(density, "vo", 3), cell(density, "exact", 0)],
+                "paired": [pair]}  # fmt: skip
+
+    paths = []
+    for name, s in (("dense", summary("high_density")), ("low", summary("low_density"))):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps(s))
+    out = tmp_path / "both"
+    merged = mod.main(["--merge", *map(str, paths), "--workdir", str(out), "--no-progress"])
+    assert [(r["density"], r["condition"]) for r in merged["conditions"]] == [
+        ("high_density", "vo"), ("high_density", "exact"),
+        ("low_density", "vo"), ("low_density", "exact")]  # fmt: skip
+    assert [p["density"] for p in merged["paired"]] == ["high_density", "low_density"]
+    assert json.loads((out / "flights.json").read_text()) == merged
+    assert (out / "distance_per_intervention.png").stat().st_size > 1000
+    table = E.table(merged)
+    assert "| low_density | exact / vo | 2 | inf | [1.20, inf] | [0.90, inf] |" in table
+    # The same cell twice, or two protocols, are refused with the file named.
+    with pytest.raises(ValueError, match="repeats the cell .'high_density', 'vo'."):
+        E.merge_run([paths[0], paths[0]], out)
+    (tmp_path / "other.json").write_text(json.dumps(summary("low_density", threshold=0.5)))
+    with pytest.raises(ValueError, match="threshold=0.5"):
+        E.merge_run([paths[0], tmp_path / "other.json"], out)
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ValueError, match="bad.json"):
+        E.merge_run([paths[0], tmp_path / "bad.json"], out)
+    with pytest.raises(SystemExit):  # the script: a clear parser error, not a traceback
+        mod.main(["--merge", str(paths[0]), str(tmp_path / "missing.json"), "--workdir",
+                  str(out)])  # fmt: skip
+
+
 @pytest.mark.parametrize("na, nb", [(0, 10), (3, 7), (5, 5), (9, 1), (4, 0), (1, 1)])
 def test_rate_ratio_interval_is_clopper_pearson_mapped_to_the_ratio(na, nb):
     from scipy.stats import binomtest

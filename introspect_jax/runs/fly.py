@@ -543,6 +543,74 @@ def summarise(cfg: FlyConfig, root: str | os.PathLike) -> dict[str, Any]:
     }
 
 
+def merge_summaries(summaries: list[dict[str, Any]]) -> dict[str, Any]:
+    """One ``flights.json`` from several, e.g. an evaluation flown one density at a time.
+
+    Each (density, condition) cell and each paired comparison must come from one summary
+    only; all must share the threshold and the introspection run (the same test protocol).
+
+    Raises:
+      ValueError: naming the summary (by its position) that repeats a cell or flew another
+        threshold or introspector.
+    """
+    if not summaries:
+        raise ValueError("merge_summaries: no summaries given")
+    first = summaries[0]
+    merged = {k: v for k, v in first.items() if k not in ("conditions", "paired")}
+    merged.update(conditions=[], paired=[])
+    cells: set[tuple[str, str]] = set()
+    pairs: set[tuple[str, str, str]] = set()
+    for k, s in enumerate(summaries):
+        for key in ("threshold", "introspection_run"):
+            if s.get(key) != first.get(key):
+                raise ValueError(
+                    f"merge_summaries: summary {k} has {key}={s.get(key)!r}, summary 0 "
+                    f"{first.get(key)!r}: not one protocol"
+                )
+        for r in s["conditions"]:
+            cell = (r["density"], r["condition"])
+            if cell in cells:
+                raise ValueError(f"merge_summaries: summary {k} repeats the cell {cell}")
+            cells.add(cell)
+            merged["conditions"].append(r)
+        for p in s.get("paired") or []:
+            pair = (p["density"], p["a"], p["b"])
+            if pair in pairs:
+                raise ValueError(f"merge_summaries: summary {k} repeats the pair {pair}")
+            pairs.add(pair)
+            merged["paired"].append(p)
+    return merged
+
+
+def merge_run(paths: list[str | os.PathLike], workdir: str | os.PathLike) -> dict[str, Any]:
+    """Reads the ``flights.json`` at ``paths``, merges them (:func:`merge_summaries`) and writes
+    the result with its Fig. 6 (``distance_per_intervention.png``) into ``workdir``.
+
+    Raises:
+      ValueError: naming the file that cannot be read or merged.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    summaries = []
+    for p in paths:
+        try:
+            summaries.append(json.loads(Path(p).read_text()))
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"cannot read {p}: {e}") from e
+        if not isinstance(summaries[-1], dict) or "conditions" not in summaries[-1]:
+            raise ValueError(f"{p} is not a fly.py flights.json (no 'conditions')")
+    try:
+        merged = merge_summaries(summaries)
+    except ValueError as e:
+        raise ValueError(f"{e} (summaries: {', '.join(map(str, paths))})") from e
+    out = Path(workdir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "flights.json").write_text(json.dumps(merged, indent=1))
+    plots.plot_distance_per_intervention(merged, out / "distance_per_intervention.png")
+    return merged
+
+
 def _ratio(a: int, b: int) -> float | None:
     return round(a / b, 4) if b else None
 
