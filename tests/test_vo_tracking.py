@@ -87,6 +87,43 @@ def test_eager_jit_vmap_identical(pairs):
     assert batch.T_cur_ref.shape == (3, 4, 4) and batch.converged.shape == (3,)
 
 
+def test_convergence_test_stops_levels_early_and_keeps_the_accuracy(pairs):
+    names = list(MOTIONS)
+    K = pairs[names[0]]["K"]
+    stop = AlignConfig(lm_stop_improvement=1e-3, lm_stop_step=1e-4)
+    # The strictest test stops every level at its first accepted step: at most one accepted
+    # step per level (4), where the fixed count accepts 8-29.
+    first = AlignConfig(lm_stop_improvement=0.999999, lm_stop_step=1.0)
+    for n in names:
+        p = pairs[n]
+        args = (p["image_ref"], _idepth(p["depth_ref"]), p["image_cur"], K)
+        fixed, early = align(*args), align(*args, config=stop)
+        assert int(early.iterations) <= int(
+            fixed.iterations
+        )  # accepted steps; a stop saves the rejected ones too
+        assert bool(early.converged)
+        rot, tr = pose_error(np.asarray(early.T_cur_ref), p["T_cur_ref"])
+        rot_f, tr_f = pose_error(np.asarray(fixed.T_cur_ref), p["T_cur_ref"])
+        # Measured: within 0.003 deg and 0.3 mm of the fixed count (whose errors here are
+        # 0.000-0.018 deg, 0.2-0.4 mm), which is the LM's float32 noise floor on these pairs.
+        assert rot <= rot_f + 0.01 and tr <= tr_f + 1e-3, (n, (rot, tr), (rot_f, tr_f))
+        assert 1 <= int(align(*args, config=first).iterations) <= 4
+    # Under vmap the loop runs until the slowest pair converges; each pair keeps its own
+    # result (same tolerances as the eager / jit / vmap test above).
+    batch = align_batch(
+        np.stack([pairs[n]["image_ref"] for n in names]),
+        np.stack([_idepth(pairs[n]["depth_ref"]) for n in names]),
+        np.stack([pairs[n]["image_cur"] for n in names]),
+        K,
+        config=stop,
+    )
+    for i, n in enumerate(names):
+        p = pairs[n]
+        one = align(p["image_ref"], _idepth(p["depth_ref"]), p["image_cur"], K, config=stop)
+        np.testing.assert_allclose(batch.T_cur_ref[i], one.T_cur_ref, rtol=0, atol=2e-5)
+        assert abs(int(batch.iterations[i]) - int(one.iterations)) <= 4
+
+
 def test_init_and_variance_weighting(pairs):
     p = pairs["large_translation"]
     d = _idepth(p["depth_ref"])

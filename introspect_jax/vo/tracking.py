@@ -65,6 +65,8 @@ class AlignConfig(Config):
         "lm_success": "(0, 1]",
         "lm_fail": ">= 1",
         "lm_lambda_min_fail": "> 0",
+        "lm_stop_improvement": "[0, 1)",
+        "lm_stop_step": ">= 0",
         "max_diff_constant": ">= 0",
         "max_diff_grad_mult": ">= 0",
         "min_good_ratio": "[0, 1]",
@@ -98,6 +100,14 @@ class AlignConfig(Config):
     lm_success: float = 0.5
     lm_fail: float = 2.0
     lm_lambda_min_fail: float = 0.2
+    # Convergence test inside a level's loop (LSD-SLAM's, both 0 = off: every level runs its
+    # ``iterations`` exactly, the fixed-count program the figures of record were measured
+    # with). A level stops at an accepted step that lowers the mean cost by less than this
+    # fraction of it (LSD-SLAM: 0.001, its ``error / lastErr > 0.999``) ...
+    lm_stop_improvement: float = 0.0
+    # ... or at a rejected step whose twist is shorter than this (LSD-SLAM's stepSizeMin is
+    # 1e-8 on the squared norm, i.e. 1e-4 here).
+    lm_stop_step: float = 0.0
     # LSD-SLAM "good pixel" test: r^2 < max_diff_constant + max_diff_grad_mult * |grad|^2.
     max_diff_constant: float = (50.0 / 255.0) ** 2
     max_diff_grad_mult: float = 0.2
@@ -316,8 +326,8 @@ def _solve(H, g, lam):
 
 
 def _align_level(T, pts, cur_stack, K_l, iters, cfg: AlignConfig, active=True):
-    """Fixed-count LM on one pyramid level; returns (T, accepted steps). No step is accepted
-    where ``active`` (bool ()) is False."""
+    """LM on one pyramid level, ``iters`` steps or until ``cfg``'s convergence test stops it;
+    returns (T, accepted steps). No step is accepted where ``active`` (bool ()) is False."""
     ev = lambda T: ph.residuals(T, pts, cur_stack, K_l, sigma_i=cfg.sigma_i, huber=cfg.huber)
 
     def stats(res):
@@ -327,7 +337,7 @@ def _align_level(T, pts, cur_stack, K_l, iters, cfg: AlignConfig, active=True):
 
     H, g, cost, n = stats(ev(T))
 
-    def body(_, s):
+    def lm_step(s):
         T, H, g, cost, n, lam, acc = s
         xi = _solve(H, g, lam)
         T_new = jnp.matmul(SE3.exp(xi).as_matrix().astype(T.dtype), T, precision=_HI)
@@ -337,7 +347,7 @@ def _align_level(T, pts, cur_stack, K_l, iters, cfg: AlignConfig, active=True):
         lam_ok = lam * cfg.lm_success
         lam_bad = jnp.where(lam == 0, cfg.lm_lambda_min_fail, lam * cfg.lm_fail)
         pick = lambda a, b: jnp.where(ok, a, b)
-        return (
+        s2 = (
             pick(T_new, T),
             pick(H2, H),
             pick(g2, g),
@@ -346,11 +356,25 @@ def _align_level(T, pts, cur_stack, K_l, iters, cfg: AlignConfig, active=True):
             pick(lam_ok, lam_bad),
             acc + ok.astype(jnp.int32),
         )
+        return s2, ok, cost - cost2, jnp.sqrt(jnp.sum(xi * xi))
 
     lam0 = jnp.asarray(cfg.lm_lambda0, jnp.float32)
     s = (T, H, g, cost, n, lam0, jnp.int32(0))
-    s = jax.lax.fori_loop(0, iters, body, s)
-    return s[0], s[6]
+    if cfg.lm_stop_improvement == 0 and cfg.lm_stop_step == 0:
+        s = jax.lax.fori_loop(0, iters, lambda _, s: lm_step(s)[0], s)
+        return s[0], s[6]
+
+    # With the convergence test: the same steps, until one says the level has converged.
+    def step(c):
+        i, _, s = c
+        s2, ok, gain, step_len = lm_step(s)
+        small_gain = ok & (gain < cfg.lm_stop_improvement * s[3])
+        small_step = ~ok & (step_len < cfg.lm_stop_step)
+        return i + 1, small_gain | small_step | ~jnp.asarray(active), s2
+
+    init = (jnp.int32(0), jnp.bool_(False), s)
+    c = jax.lax.while_loop(lambda c: (c[0] < iters) & ~c[1], step, init)
+    return c[2][0], c[2][6]
 
 
 def _align(image_ref, idepth_ref, image_cur, K, idepth_var_ref, T_init, cfg: AlignConfig):
