@@ -9,7 +9,10 @@ Pairs (reference depth exact, as both methods need a source depth):
   destination by depth; without it it refuses); ours does not.
   Errors: rotation (degrees) and translation (cm) of ``T_true^-1 T_est``; times: median of
   ``--repeats`` runs after a warm-up (compilation excluded), wall clock, this machine.
-Batched: ``align_batch`` pairs/s at batch 1, 8, 64 (one vmapped call per batch).
+  Beside the defaults (a fixed number of LM steps per level), ours with LSD-SLAM's convergence
+  test inside each level (``STOP``: a level ends at an accepted step that gains < 0.1 % of the
+  cost, or at a rejected step shorter than 1e-4), the lever of issue 20.
+Batched: ``align_batch`` pairs/s at batch 1, 8, 64 (one vmapped call per batch), both configs.
 Sequences: ``run_vo`` (monocular, first-frame stereo or exact depth fixes the scale) on a clean
 forest flight and on the planes sequence: ATE after sim(3) alignment, median relative
 inverse-depth error of the semi-dense map against exact depth, fraction of pixels with an
@@ -38,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from introspect_jax.vo import VOConfig, align, align_batch, run_vo
+from introspect_jax.vo import AlignConfig, VOConfig, align, align_batch, run_vo
 from introspect_jax.vo import synthetic as syn
 from introspect_jax.vo.metrics import ate, idepth_error, pose_error
 from introspect_jax.vo.opencv_baseline import make_odometry, opencv_align
@@ -102,6 +105,9 @@ def plane_pairs(size):
     return out
 
 
+STOP = AlignConfig(lm_stop_improvement=1e-3, lm_stop_step=1e-4)
+
+
 def bench_pairs(pairs, repeats):
     rows = []
     for p in pairs:
@@ -110,6 +116,10 @@ def bench_pairs(pairs, repeats):
         args = [jnp.asarray(x) for x in (p["image_ref"], d, p["image_cur"])]
         r = align(*args, K)
         t_ours = _time(lambda a=args, k=K: jax.block_until_ready(align(*a, k)), repeats)
+        r_stop = align(*args, K, config=STOP)
+        t_stop = _time(
+            lambda a=args, k=K: jax.block_until_ready(align(*a, k, config=STOP)), repeats
+        )
         odo = make_odometry(K)
         ok, Rt = opencv_align(odo, p["image_ref"], p["depth_ref"], p["image_cur"], p["depth_cur"])
         t_cv = _time(
@@ -126,6 +136,9 @@ def bench_pairs(pairs, repeats):
                 ours=pose_error(np.asarray(r.T_cur_ref), p["T_cur_ref"]),
                 ours_ok=bool(r.converged),
                 t_ours=t_ours,
+                stop=pose_error(np.asarray(r_stop.T_cur_ref), p["T_cur_ref"]),
+                stop_ok=bool(r_stop.converged),
+                t_stop=t_stop,
                 cv=pose_error(Rt, p["T_cur_ref"]),
                 cv_ok=ok,
                 t_cv=t_cv,
@@ -134,14 +147,17 @@ def bench_pairs(pairs, repeats):
     return rows
 
 
-def bench_batch(pair, batches, repeats):
+def bench_batch(pair, batches, repeats, config=None):
     out = {}
     d = _idepth(pair["depth_ref"])
     for b in batches:
         refs = jnp.asarray(np.repeat(pair["image_ref"][None], b, 0))
         ids = jnp.asarray(np.repeat(d[None], b, 0))
         curs = jnp.asarray(np.repeat(pair["image_cur"][None], b, 0))
-        fn = lambda a=refs, i=ids, c=curs: jax.block_until_ready(align_batch(a, i, c, pair["K"]))
+
+        def fn(a=refs, i=ids, c=curs):
+            return jax.block_until_ready(align_batch(a, i, c, pair["K"], config=config))
+
         out[b] = b / _time(fn, max(1, repeats // 2))
     return out
 
@@ -333,10 +349,31 @@ def _pairs_part(args, size, gaps):
         f"{1000 * np.median([w['t_ours'] for w in rows]):.1f} | {med('cv', 0):.3f} | {100 * med('cv', 1):.2f} | "
         f"{1000 * np.median([w['t_cv'] for w in rows]):.1f} |"
     )
-    tp = bench_batch(pairs[0], (1, 8) if args.quick else (1, 8, 64), args.repeats)
-    print("\n| align_batch batch | " + " | ".join(str(b) for b in tp) + " |")
-    print("|---|" + "---|" * len(tp))
-    print("| pairs/s | " + " | ".join(f"{v:.1f}" for v in tp.values()) + " |")
+    print(
+        "\nours with the convergence test (STOP) beside the fixed count and cv2, same pairs:\n"
+        "| pair | rot (deg) | trans (cm) | ms | ms fixed count | ms cv2 | time / cv2 |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for w in rows:
+        flag = "" if w["stop_ok"] else " (fail)"
+        print(
+            f"| {w['name']} | {w['stop'][0]:.3f} | {100 * w['stop'][1]:.2f}{flag} | "
+            f"{1000 * w['t_stop']:.1f} | {1000 * w['t_ours']:.1f} | {1000 * w['t_cv']:.1f} | "
+            f"{w['t_stop'] / w['t_cv']:.2f} |"
+        )
+    print(
+        f"| **median** | {med('stop', 0):.3f} | {100 * med('stop', 1):.2f} | "
+        f"{1000 * np.median([w['t_stop'] for w in rows]):.1f} | "
+        f"{1000 * np.median([w['t_ours'] for w in rows]):.1f} | "
+        f"{1000 * np.median([w['t_cv'] for w in rows]):.1f} | "
+        f"{np.median([w['t_stop'] / w['t_cv'] for w in rows]):.2f} |"
+    )
+    batches = (1, 8) if args.quick else (1, 8, 64)
+    print("\n| align_batch batch | " + " | ".join(str(b) for b in batches) + " |")
+    print("|---|" + "---|" * len(batches))
+    for label, config in (("pairs/s, fixed count", None), ("pairs/s, STOP", STOP)):
+        tp = bench_batch(pairs[0], batches, args.repeats, config)
+        print(f"| {label} | " + " | ".join(f"{v:.1f}" for v in tp.values()) + " |")
 
 
 def _sequences_part(args):

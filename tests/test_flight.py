@@ -368,6 +368,13 @@ def test_summaries_flown_a_density_at_a_time_merge_into_one_table_and_figure(tmp
     assert (out / "distance_per_intervention.png").stat().st_size > 1000
     table = E.table(merged)
     assert "| low_density | exact / vo | 2 | inf | [1.20, inf] | [0.90, inf] |" in table
+    assert merged["introspection_run"] == "r" and merged["introspector"] is None
+    # A moved run folder is kept as a list; another introspector identity is refused.
+    moved = summary("low_density") | {"introspection_run": "record/r", "introspector": "ab"}
+    m2 = E.merge_summaries([summary("high_density") | {"introspector": "ab"}, moved])
+    assert m2["introspection_run"] == ["r", "record/r"] and m2["introspector"] == "ab"
+    with pytest.raises(ValueError, match="introspector cd"):
+        E.merge_summaries([moved, summary("high_density") | {"introspector": "cd"}])
     # The same cell twice, or two protocols, are refused with the file named.
     with pytest.raises(ValueError, match="repeats the cell .'high_density', 'vo'."):
         E.merge_run([paths[0], paths[0]], out)

@@ -446,7 +446,8 @@ def summarise(cfg: FlyConfig, root: str | os.PathLike) -> dict[str, Any]:
     the alerts and interventions looked like (``flights.json``)."""
     root = Path(root)
     rows = []
-    for (dens, cond), flights in _flights(cfg, root).items():
+    flown = _flights(cfg, root)
+    for (dens, cond), flights in flown.items():
         s = [f["summary"] for f in flights]
         D = float(sum(x["distance_m"] for x in s))
         N = int(sum(x["interventions"] for x in s))
@@ -540,6 +541,16 @@ def summarise(cfg: FlyConfig, root: str | os.PathLike) -> dict[str, Any]:
         "paired": _paired(cfg, root),
         "threshold": cfg.loop.threshold,
         "introspection_run": cfg.introspection_run,
+        # The identity (sha1 of the weights) of the introspector the flights used.
+        "introspector": next(
+            (
+                f["identity"]["introspector"]
+                for rows in flown.values()
+                for f in rows
+                if f["identity"].get("introspector")
+            ),
+            None,
+        ),
     }
 
 
@@ -547,7 +558,10 @@ def merge_summaries(summaries: list[dict[str, Any]]) -> dict[str, Any]:
     """One ``flights.json`` from several, e.g. an evaluation flown one density at a time.
 
     Each (density, condition) cell and each paired comparison must come from one summary
-    only; all must share the threshold and the introspection run (the same test protocol).
+    only, and all must share the threshold. The introspector is compared by its identity (the
+    sha1 of its weights, ``"introspector"``, which summaries carry since this function exists)
+    where both summaries have one; a run folder can move (``checkpoints/record`` keeps copies),
+    so differing ``introspection_run`` paths are kept, as a list, not refused.
 
     Raises:
       ValueError: naming the summary (by its position) that repeats a cell or flew another
@@ -560,13 +574,19 @@ def merge_summaries(summaries: list[dict[str, Any]]) -> dict[str, Any]:
     merged.update(conditions=[], paired=[])
     cells: set[tuple[str, str]] = set()
     pairs: set[tuple[str, str, str]] = set()
+    ids = [s.get("introspector") for s in summaries]
     for k, s in enumerate(summaries):
-        for key in ("threshold", "introspection_run"):
-            if s.get(key) != first.get(key):
-                raise ValueError(
-                    f"merge_summaries: summary {k} has {key}={s.get(key)!r}, summary 0 "
-                    f"{first.get(key)!r}: not one protocol"
-                )
+        if s.get("threshold") != first.get("threshold"):
+            raise ValueError(
+                f"merge_summaries: summary {k} has threshold={s.get('threshold')!r}, summary 0 "
+                f"{first.get('threshold')!r}: not one protocol"
+            )
+        known = [i for i in ids[:k] if i is not None]
+        if ids[k] is not None and known and ids[k] != known[0]:
+            raise ValueError(
+                f"merge_summaries: summary {k} flew introspector {ids[k]}, an earlier one "
+                f"{known[0]}: not one protocol"
+            )
         for r in s["conditions"]:
             cell = (r["density"], r["condition"])
             if cell in cells:
@@ -579,6 +599,10 @@ def merge_summaries(summaries: list[dict[str, Any]]) -> dict[str, Any]:
                 raise ValueError(f"merge_summaries: summary {k} repeats the pair {pair}")
             pairs.add(pair)
             merged["paired"].append(p)
+    runs = list(dict.fromkeys(s.get("introspection_run") for s in summaries))
+    merged["introspection_run"] = runs[0] if len(runs) == 1 else runs
+    known = [i for i in ids if i is not None]
+    merged["introspector"] = known[0] if known else None
     return merged
 
 
