@@ -485,6 +485,9 @@ def frontier(folder, repeats: int, image: str | None = None) -> dict | None:
     rows = []
     for label, cfg in tqdm(settings, desc="frontier", unit="setting"):
         e, ms = measure(ours_fn(cfg))
+        # Each setting is two new programs (one per image size); dropping the compiled ones
+        # keeps a 50-setting grid within the process's memory maps (LLVM runs out otherwise).
+        jax.clear_caches()
         levels = max(len(pyramid_shapes(*p["f0"].shape, cfg)) for p in pairs)
         rows.append(dict(label=label, epe=e, ms=ms, levels=levels, config=cfg.to_dict()))
     dis_e, dis_ms = peers["OpenCV DIS medium"]
@@ -554,7 +557,7 @@ def _plot_frontier(rows, front, peers, path):
     ax.set_xscale("log")
     ax.set_xlabel("ms per pair (this machine)")
     ax.set_ylabel("mean EPE, px (Middlebury, 4 pairs)")
-    top = min(1.0, max(r["epe"] for r in rows) * 1.05)
+    top = max([r["epe"] for r in rows] + [e for e, _ in peers.values()]) * 1.05
     ax.set_ylim(0.8 * min(min(r["epe"] for r in rows), 0.85 * dis_e), top)
     ax.set_title("TV-L1 speed-accuracy (markers: 1/2/3/5/8 warps); boxes: the targets")
     ax.legend(fontsize=7, loc="upper right")
