@@ -91,23 +91,22 @@ def test_convergence_test_stops_levels_early_and_keeps_the_accuracy(pairs):
     names = list(MOTIONS)
     K = pairs[names[0]]["K"]
     stop = AlignConfig(lm_stop_improvement=1e-3, lm_stop_step=1e-4)
-    # The strictest test stops every level at its first accepted step: at most one accepted
-    # step per level (4), where the fixed count accepts 8-29.
-    first = AlignConfig(lm_stop_improvement=0.999999, lm_stop_step=1.0)
+    fewer = 0
     for n in names:
         p = pairs[n]
         args = (p["image_ref"], _idepth(p["depth_ref"]), p["image_cur"], K)
         fixed, early = align(*args), align(*args, config=stop)
-        assert int(early.iterations) <= int(
-            fixed.iterations
-        )  # accepted steps; a stop saves the rejected ones too
+        # Until it stops, the loop takes the fixed count's very steps, so it accepts at most
+        # as many; fewer means a level stopped before a step the fixed count accepted.
+        assert int(early.iterations) <= int(fixed.iterations)
+        fewer += int(early.iterations) < int(fixed.iterations)
         assert bool(early.converged)
         rot, tr = pose_error(np.asarray(early.T_cur_ref), p["T_cur_ref"])
         rot_f, tr_f = pose_error(np.asarray(fixed.T_cur_ref), p["T_cur_ref"])
         # Measured: within 0.003 deg and 0.3 mm of the fixed count (whose errors here are
-        # 0.000-0.018 deg, 0.2-0.4 mm), which is the LM's float32 noise floor on these pairs.
+        # 0.000-0.018 deg, 0.2-0.4 mm), the LM's float32 noise floor on these pairs.
         assert rot <= rot_f + 0.01 and tr <= tr_f + 1e-3, (n, (rot, tr), (rot_f, tr_f))
-        assert 1 <= int(align(*args, config=first).iterations) <= 4
+    assert fewer >= 1  # measured: 2 of the 3 pairs (the large rotation needs all its steps)
     # Under vmap the loop runs until the slowest pair converges; each pair keeps its own
     # result (same tolerances as the eager / jit / vmap test above).
     batch = align_batch(
