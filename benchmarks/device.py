@@ -2,8 +2,8 @@
 
 The script a session runs when it is lent an accelerator (issue 20, deliverable 5): one call,
 no arguments, at most ``--budget`` seconds (default 540, under the device's 10-minute limit per
-command), each benchmark in its own process with its own share of the budget, its output kept
-in ``--out`` (default ``$OUT`` when set, else ``benchmarks/device_results``), and a summary
+command), each benchmark in its own process with its share of the budget left (time one does
+not use goes to the ones after it), its output kept in ``--out`` (default ``$OUT`` when set, else ``benchmarks/device_results``), and a summary
 table (benchmark, exit status, seconds, log) with the device printed at the end and written
 to ``summary.md`` there. A benchmark that runs past its share is stopped (its log up to then is
 kept) and the next one starts; nothing is retried.
@@ -130,7 +130,7 @@ def main(argv=None) -> int:
     if args.budget <= 0:
         p.error(f"--budget must be > 0 seconds, got {args.budget}")
     total_share = sum(s[3] for s in suite)
-    if args.dry_run:
+    if args.dry_run:  # the shares if every benchmark used all of its own
         for name, full, quick, share in suite:
             limit = args.budget * share / total_share
             print(f"{name:14s} {limit:5.0f} s  python benchmarks/{quick if args.quick else full}")
@@ -142,13 +142,13 @@ def main(argv=None) -> int:
     device = _device()
     print(f"device: {device}; budget {args.budget:.0f} s; logs in {out}", flush=True)
     rows = []
-    spent_budget = time.perf_counter() - start
-    for name, full, quick, share in suite:
+    for k, (name, full, quick, share) in enumerate(suite):
         left = args.budget - (time.perf_counter() - start)
         if left < 5:
             rows.append((name, "not run (budget spent)", 0.0, "-"))
             continue
-        limit = min(left, (args.budget - spent_budget) * share / total_share)
+        # Its share of what is left, so that time a benchmark did not use goes to the next.
+        limit = left * share / sum(s[3] for s in suite[k:])
         print(f"[{name}] up to {limit:.0f} s: python benchmarks/{quick if args.quick else full}")
         rc, seconds, log = _run(name, quick if args.quick else full, limit, out)
         status = "stopped (time share)" if rc is None else ("ok" if rc == 0 else f"exit {rc}")
