@@ -44,10 +44,12 @@ def main(argv: list[str] | None = None) -> dict:
         nargs="+",
         default=None,
         metavar="FLIGHTS_JSON",
-        help="fly nothing: merge these flights.json into --workdir's, with its table and Fig. 6",
+        help="fly nothing: merge these flights.json into --workdir (required, not a run folder) with the table and Fig. 6",
     )
     args, cfg, workdir = setup(parser, argv, fly.Config, fly.preset, "fly")
     if args.merge:
+        if not args.workdir:
+            parser.error("--merge needs --workdir (the folder for the merged table and figure)")
         return _merge(parser, args.merge, workdir)
     if args.introspection_run is not None:
         cfg = cfg.replace(introspection_run=args.introspection_run)

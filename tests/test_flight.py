@@ -384,6 +384,11 @@ def test_summaries_flown_a_density_at_a_time_merge_into_one_table_and_figure(tmp
     (tmp_path / "bad.json").write_text("{not json")
     with pytest.raises(ValueError, match="bad.json"):
         E.merge_run([paths[0], tmp_path / "bad.json"], out)
+    (tmp_path / "run" / "flights").mkdir(parents=True)  # a run's own folder is not overwritten
+    with pytest.raises(ValueError, match="run folder"):
+        E.merge_run(paths, tmp_path / "run")
+    with pytest.raises(SystemExit):  # --workdir is required: the default is a run's folder
+        mod.main(["--merge", *map(str, paths)])
     with pytest.raises(SystemExit):  # the script: a clear parser error, not a traceback
         mod.main(["--merge", str(paths[0]), str(tmp_path / "missing.json"), "--workdir",
                   str(out)])  # fmt: skip

@@ -611,7 +611,8 @@ def merge_run(paths: list[str | os.PathLike], workdir: str | os.PathLike) -> dic
     the result with its Fig. 6 (``distance_per_intervention.png``) into ``workdir``.
 
     Raises:
-      ValueError: naming the file that cannot be read or merged.
+      ValueError: naming the file that cannot be read or merged, or a ``workdir`` that is a
+        run's own folder (it has ``flights/``: its ``flights.json`` is not overwritten).
     """
     import matplotlib
 
@@ -629,6 +630,10 @@ def merge_run(paths: list[str | os.PathLike], workdir: str | os.PathLike) -> dic
     except ValueError as e:
         raise ValueError(f"{e} (summaries: {', '.join(map(str, paths))})") from e
     out = Path(workdir)
+    if (out / "flights").is_dir():
+        raise ValueError(
+            f"{out} is a fly.py run folder (it holds flights/); merge into another folder"
+        )
     out.mkdir(parents=True, exist_ok=True)
     (out / "flights.json").write_text(json.dumps(merged, indent=1))
     plots.plot_distance_per_intervention(merged, out / "distance_per_intervention.png")
