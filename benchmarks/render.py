@@ -3,6 +3,9 @@
 Rows, at 320x240 and 640x480 on the current JAX device:
   * mono: one view per frame (radiance, depth, surface), batch 1 and batch 8 (one vmapped call);
   * stereo: the left + right views of a frame in one call (batch 2 views, and 8 frames = 16);
+  * both again with ``view_renderer(..., library_fusions=False)`` (XLA:CPU's YNNPACK fusions
+    off: its own emitters for every op; last bits differ, see ``view_renderer``), the program
+    that meets issue 20's 30 frames/s at 320x240, batch 1, on this project's CPU;
   * camera: camera effects (vignetting, auto-exposure gain, motion blur, noise) on a batch of 8;
   * SGBM: OpenCV StereoSGBM on one pair (host, the stereo ground truth);
   * simulate: the whole pipeline per stereo frame (``iter_simulation``: render both views,
@@ -59,34 +62,28 @@ def run(size: tuple[int, int], repeats: int, frames: int = 16) -> list[tuple]:
     T = plan.flight.T_w_c
     fn = view_renderer(h, w, rcfg)
     rows = []
-    for batch in (1, 8):
-        P = jnp.asarray(T[:batch], jnp.float32)
-        first, t = _time(lambda P=P: fn(scene, P, K), repeats)
-        rows.append(
-            (
-                f"{w}x{h}",
-                "mono RGB+depth",
-                batch,
-                batch / t,
-                1e3 * t / batch,
-                1e3 * _CPU[0] / batch,
-                first,
-            )
-        )
-    for batch in (1, 8):
-        P = jnp.asarray(np.concatenate([T[:batch], stereo_poses(T[:batch], 0.12)]), jnp.float32)
-        first, t = _time(lambda P=P: fn(scene, P, K), repeats)
-        rows.append(
-            (
-                f"{w}x{h}",
-                "stereo pair",
-                batch,
-                batch / t,
-                1e3 * t / batch,
-                1e3 * _CPU[0] / batch,
-                first,
-            )
-        )
+    for lib in (True, False):
+        f = view_renderer(h, w, rcfg, library_fusions=lib)
+        tag = "" if lib else ", library fusions off"
+        for what, views in (("mono RGB+depth", lambda P: P), ("stereo pair", None)):
+            for batch in (1, 8):
+                if views is None:
+                    P = np.concatenate([T[:batch], stereo_poses(T[:batch], 0.12)])
+                else:
+                    P = T[:batch]
+                P = jnp.asarray(P, jnp.float32)
+                first, t = _time(lambda P=P, f=f: f(scene, P, K), repeats)
+                rows.append(
+                    (
+                        f"{w}x{h}",
+                        what + tag,
+                        batch,
+                        batch / t,
+                        1e3 * t / batch,
+                        1e3 * _CPU[0] / batch,
+                        first,
+                    )
+                )
     out = fn(scene, jnp.asarray(T[:8], jnp.float32), K)
     cam = batched_camera(EffectsConfig())
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(0), i))(jnp.arange(8))
@@ -160,6 +157,7 @@ def main(argv=None) -> None:
         print(
             f"| {size:8} | {what:48} | {b:5d} | {fps:8.1f} | {ms:8.1f} | {cpu:12.1f} | {fs:>12} |"
         )
+    print("\ntarget (issue 20): >= 30 frames/s at 320x240, batch 1 (mono RGB+depth)")
 
 
 if __name__ == "__main__":

@@ -12,6 +12,9 @@ Pairs (reference depth exact, as both methods need a source depth):
   Beside the defaults (a fixed number of LM steps per level), ours with LSD-SLAM's convergence
   test inside each level (``STOP``: a level ends at an accepted step that gains < 0.1 % of the
   cost, or at a rejected step shorter than 1e-4), the lever of issue 20.
+``--part levers`` (not in ``all``): issue 20's levers on the alignment's time side by side on
+the same pairs, with cv2: points per level, the convergence test, three levels instead of four,
+and XLA:CPU's YNNPACK library fusions off (``compiler_options``; XLA's own emitters).
 Batched: ``align_batch`` pairs/s at batch 1, 8, 64 (one vmapped call per batch), both configs.
 Sequences: ``run_vo`` (monocular, first-frame stereo or exact depth fixes the scale) on a clean
 forest flight and on the planes sequence: ATE after sim(3) alignment, median relative
@@ -41,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from introspect_jax.parallel import NO_LIBRARY_FUSIONS
 from introspect_jax.vo import AlignConfig, VOConfig, align, align_batch, run_vo
 from introspect_jax.vo import synthetic as syn
 from introspect_jax.vo.metrics import ate, idepth_error, pose_error
@@ -262,7 +266,9 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--images", type=Path, default=None, help="folder for vo_*.png figures")
-    ap.add_argument("--part", choices=("all", "pairs", "sequences", "euroc"), default="all")
+    ap.add_argument(
+        "--part", choices=("all", "pairs", "levers", "sequences", "euroc"), default="all"
+    )
     ap.add_argument(
         "--euroc",
         type=Path,
@@ -277,6 +283,8 @@ def main(argv=None):
     )
     if args.part in ("all", "pairs"):
         _pairs_part(args, size, gaps)
+    if args.part == "levers":  # not in "all": about 3 minutes of its own
+        _levers_part(args, size, gaps)
     if args.part in ("all", "sequences"):
         _sequences_part(args)
     if args.part in ("all", "euroc"):
@@ -324,6 +332,108 @@ def _euroc_part(args):
         f"| {seq.name} | {n} | {(n - 1) / dt:.2f} | {int(r.converged.sum())} / {n} | "
         f"{int(r.keyframe.sum())} | {err:.3f} | {frac:.3f} |"
     )
+
+
+# Issue 20's levers on the alignment's time: points per level, the convergence test, the
+# number of levels, and XLA:CPU's YNNPACK library fusions (off: its own emitters).
+LEVERS = (
+    ("defaults (fixed count, 12000 points)", AlignConfig(), True),
+    ("STOP, 12000 points", STOP, True),
+    ("STOP, 12000 points, library fusions off", STOP, False),
+    ("STOP, 4000 points", STOP.replace(points_per_level=4000), True),
+    ("STOP, 4000 points, library fusions off", STOP.replace(points_per_level=4000), False),
+    ("STOP, 3000 points", STOP.replace(points_per_level=3000), True),
+    ("STOP, 3000 points, library fusions off", STOP.replace(points_per_level=3000), False),
+    ("STOP, 3 levels (4, 6, 10 steps)", STOP.replace(num_levels=3, iterations=(4, 6, 10)), True),
+)
+
+
+def bench_levers(pairs, repeats, levers=LEVERS):
+    """Rotation / translation errors and times per pair of cv2 and of each lever. The timings
+    are interleaved (each round times cv2 and every lever once on every pair), so that the
+    machine's drift, as large as the effects here, moves all of them alike; medians over the
+    rounds. Returns [(label, block sizes, errors (pairs, 2), ms (pairs,))]."""
+    from introspect_jax.vo.tracking import _align
+
+    programs = {
+        True: jax.jit(_align, static_argnames=("cfg",)),
+        False: jax.jit(
+            _align,
+            static_argnames=("cfg",),
+            compiler_options=dict(NO_LIBRARY_FUSIONS),
+        ),
+    }
+    calls, errors = [], []  # per row: one timed callable per pair
+    cv_calls, cv_err = [], []
+    for p in pairs:
+        odo = make_odometry(p["K"])
+        ok, Rt = opencv_align(odo, p["image_ref"], p["depth_ref"], p["image_cur"], p["depth_cur"])
+        cv_err.append(pose_error(Rt, p["T_cur_ref"]) if ok else (np.inf, np.inf))
+        cv_calls.append(
+            lambda o=odo, q=p: opencv_align(
+                o, q["image_ref"], q["depth_ref"], q["image_cur"], q["depth_cur"]
+            )
+        )
+    calls.append(cv_calls)
+    errors.append(cv_err)
+    for _, cfg, lib in levers:
+        f, row_calls, row_err = programs[lib], [], []
+        for p in pairs:
+            a = [jnp.asarray(x) for x in (p["image_ref"], _idepth(p["depth_ref"]), p["image_cur"])]
+            K = jnp.asarray(p["K"], jnp.float32)
+            r = f(*a, K, None, None, cfg)
+            row_err.append(pose_error(np.asarray(r.T_cur_ref), p["T_cur_ref"]))
+            row_calls.append(
+                lambda a=a, K=K, f=f, c=cfg: jax.block_until_ready(f(*a, K, None, None, c))
+            )
+        calls.append(row_calls)
+        errors.append(row_err)
+    times = np.zeros((len(calls), len(pairs), repeats))
+    for fn in (c for row in calls for c in row):
+        fn()  # warm-up
+    for k in range(repeats):
+        for i, row in enumerate(calls):
+            for j, fn in enumerate(row):
+                t = time.perf_counter()
+                fn()
+                times[i, j, k] = time.perf_counter() - t
+    med = 1e3 * np.median(times, axis=-1)
+    h, w = pairs[0]["image_ref"].shape
+    blocks = [""] + [
+        ", ".join(str(c.block_size(h >> lvl, w >> lvl)) for lvl in range(c.num_levels))
+        for _, c, _ in levers
+    ]
+    labels = ["cv2.Odometry (RGB)"] + [lab for lab, _, _ in levers]
+    return [(labels[i], blocks[i], np.array(errors[i], float), med[i]) for i in range(len(calls))]
+
+
+def _levers_part(args, size, gaps):
+    pairs = forest_pairs(gaps, size) + plane_pairs(size)
+    repeats = max(args.repeats, 9)
+    rows = bench_levers(pairs, repeats)
+    _, _, cv_e, cv_t = rows[0]
+    rot_cv, tr_cv = np.median(cv_e[:, 0]), np.median(cv_e[:, 1])
+    print(
+        f"\nissue 20's levers, {len(pairs)} pairs ({', '.join(p['name'] for p in pairs)}), "
+        f"{repeats} interleaved rounds; target: ms <= cv2's with rot and trans <= half of "
+        "cv2's medians (a failed cv2 pair counts as an infinite error)"
+    )
+    print(
+        "| config | blocks (px, fine to coarse) | rot (deg), median / max | trans (cm), median | "
+        "ms, median | time / cv2 (median over pairs) | target |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for label, blocks, err, ts in rows:
+        rot, tr, t = np.median(err[:, 0]), np.median(err[:, 1]), np.median(ts)
+        ratio = np.median(ts / cv_t)
+        met = ""
+        if not label.startswith("cv2"):
+            ok = ratio <= 1.0 and rot <= rot_cv / 2 and tr <= tr_cv / 2
+            met = "met" if ok else "not met"
+        print(
+            f"| {label} | {blocks} | {rot:.3f} / {np.max(err[:, 0]):.3f} | {100 * tr:.2f} | "
+            f"{t:.1f} | {ratio:.2f} | {met} |"
+        )
 
 
 def _pairs_part(args, size, gaps):

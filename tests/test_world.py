@@ -23,7 +23,16 @@ from introspect_jax.world import (
 from introspect_jax.world import effects as fx
 from introspect_jax.world.flight import SEGMENT_LABELS, camera_pose, camera_velocities, so3_log
 from introspect_jax.world.forest import clear_around_path, point_segment_distance
-from introspect_jax.world.render import BUSH, CROWN, GROUND, SKY, TRUNK, make_scene, stereo_poses
+from introspect_jax.world.render import (
+    BUSH,
+    CROWN,
+    GROUND,
+    SKY,
+    TRUNK,
+    make_scene,
+    stereo_poses,
+    view_renderer,
+)
 
 SIZE = (96, 72)
 RCFG = RenderConfig(max_trees=8, max_bushes=4)
@@ -275,6 +284,26 @@ def test_render_eager_jit_and_vmap_agree(real_view):
     b_d, o_d2 = both["depth"][0][same2], out["depth"][same2]
     assert np.all(np.abs(b_d - o_d2) <= (1e-3 + 2e-7 * o_d2) * o_d2), np.abs(b_d - o_d2).max()
     assert not np.allclose(both["depth"][1], out["depth"])
+
+
+def test_renderer_without_library_fusions_agrees(real_view):
+    # view_renderer(library_fusions=False): the same arithmetic through XLA's own emitters
+    # instead of YNNPACK's (whose sums of products are fused multiply-adds): equal up to
+    # rounding, so the bounds of the eager comparison above hold.
+    forest, fcfg, T, K, out = real_view
+    cfg = RenderConfig()
+    scene = make_scene(forest, fcfg, cfg)
+    fn = view_renderer(SIZE[1], SIZE[0], cfg, library_fusions=False)
+    assert fn is not view_renderer(SIZE[1], SIZE[0], cfg)
+    P = jnp.asarray(np.stack([T] * 8), jnp.float32)  # render_poses' padded batch of 8
+    fast = {k: np.asarray(v)[0] for k, v in fn(scene, P, jnp.asarray(K, jnp.float32)).items()}
+    same = fast["surface"] == out["surface"]
+    assert same.mean() > 0.998
+    f_d, o_d = fast["depth"][same], out["depth"][same]
+    assert np.all(np.abs(f_d - o_d) <= (1e-3 + 2e-7 * o_d) * o_d), np.abs(f_d - o_d).max()
+    assert np.median(np.abs(fast["depth"] - out["depth"])) < 1e-5
+    np.testing.assert_allclose(fast["radiance"][same], out["radiance"][same], atol=2e-2)
+    assert np.array_equal(fast["instance"][same], out["instance"][same])
 
 
 def test_render_rejects_bad_pose(real_view):

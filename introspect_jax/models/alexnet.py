@@ -352,12 +352,16 @@ class AlexNetStack(nn.Module):
                 dtype=dtype,
                 name=spec.name,
             )(x)
-            x = nn.relu(x)
+            # Named scopes only label the compiled ops (benchmarks/nets.py --profile).
+            with jax.named_scope(f"relu_{spec.name}"):
+                x = nn.relu(x)
             inter[spec.name] = x
             if spec.lrn:
-                x = local_response_norm(x)
+                with jax.named_scope(f"lrn_{spec.name}"):
+                    x = local_response_norm(x)
             if spec.pool:
-                x = max_pool(x, ceil_mode=caffe)
+                with jax.named_scope(f"pool_{spec.name}"):
+                    x = max_pool(x, ceil_mode=caffe)
         if not caffe:
             x = adaptive_avg_pool(x, (6, 6))
         inter["pool5"] = x
@@ -366,7 +370,8 @@ class AlexNetStack(nn.Module):
             if not caffe:
                 x = nn.Dropout(cfg.dropout, deterministic=not train, name=f"{name}_dropout")(x)
             x = nn.Dense(cfg.fc_dim, dtype=dtype, name=name)(x)
-            x = nn.relu(x)
+            with jax.named_scope(f"relu_{name}"):
+                x = nn.relu(x)
             if caffe:
                 x = nn.Dropout(cfg.dropout, deterministic=not train, name=f"{name}_dropout")(x)
             inter[name] = x

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from introspect_jax.configs import Config
-from introspect_jax.parallel import pad_batch
+from introspect_jax.parallel import NO_LIBRARY_FUSIONS, pad_batch
 from introspect_jax.world.forest import Forest, ForestConfig
 from introspect_jax.world.intersect import _INF, _dot
 from introspect_jax.world.shading import (
@@ -324,11 +324,25 @@ def render_view(
 
 
 @functools.lru_cache(maxsize=32)
-def view_renderer(height: int, width: int, cfg: RenderConfig):
+def view_renderer(height: int, width: int, cfg: RenderConfig, *, library_fusions: bool = True):
     """``f(scene, T_w_c (B, 4, 4), K (3, 3)) -> dict of (B, ...)``: :func:`render_view` vmapped
-    over poses and jitted once per (image size, config)."""
+    over poses and jitted once per (image size, config).
+
+    ``library_fusions=False`` compiles the renderer with XLA:CPU's YNNPACK fusions off (its own
+    loop emitters for every op). JAX 0.10 on CPU otherwise runs the many small reductions over
+    3-vectors (dot products of rays with axes) as YNNPACK kernels, about 60 % of a frame; off,
+    a 320x240 frame takes 2-3x less time here (benchmarks/render.py prints both). The images
+    then differ in their last bits (the YNNPACK sums of products are fused multiply-adds, XLA's
+    own are not): about 3 % of the pixels' radiance and depth move by an ulp or so, and a pixel
+    at a silhouette can change its surface. Every pipeline (datasets, flights) keeps the default
+    (True), the program its figures of record were rendered with: a closed-loop flight is
+    chaotic in such bits (docs/world.md). Other backends ignore the option.
+    """
     single = functools.partial(render_view, height=height, width=width, cfg=cfg)
-    return jax.jit(jax.vmap(single, in_axes=(None, 0, None)))
+    options = None
+    if not library_fusions and jax.default_backend() == "cpu":
+        options = dict(NO_LIBRARY_FUSIONS)
+    return jax.jit(jax.vmap(single, in_axes=(None, 0, None)), compiler_options=options)
 
 
 def stereo_poses(T_w_c: np.ndarray, baseline: float) -> np.ndarray:
