@@ -14,7 +14,9 @@ Pairs (reference depth exact, as both methods need a source depth):
   cost, or at a rejected step shorter than 1e-4), the lever of issue 20.
 ``--part levers`` (not in ``all``): issue 20's levers on the alignment's time side by side on
 the same pairs, with cv2: points per level, the convergence test, three levels instead of four,
-and XLA:CPU's YNNPACK library fusions off (``compiler_options``; XLA's own emitters).
+and XLA:CPU's YNNPACK library fusions off (``align(..., library_fusions=False)``). Run it also
+under ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`` (single-threaded XLA, as the flights'
+workers run): this op-bound program is faster without the intra-op thread pool.
 Batched: ``align_batch`` pairs/s at batch 1, 8, 64 (one vmapped call per batch), both configs.
 Sequences: ``run_vo`` (monocular, first-frame stereo or exact depth fixes the scale) on a clean
 forest flight and on the planes sequence: ATE after sim(3) alignment, median relative
@@ -37,6 +39,7 @@ fraction of pixels with a VO estimate).
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 from pathlib import Path
 
@@ -44,7 +47,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from introspect_jax.parallel import NO_LIBRARY_FUSIONS
 from introspect_jax.vo import AlignConfig, VOConfig, align, align_batch, run_vo
 from introspect_jax.vo import synthetic as syn
 from introspect_jax.vo.metrics import ate, idepth_error, pose_error
@@ -342,6 +344,11 @@ LEVERS = (
     ("STOP, 12000 points, library fusions off", STOP, False),
     ("STOP, 4000 points", STOP.replace(points_per_level=4000), True),
     ("STOP, 4000 points, library fusions off", STOP.replace(points_per_level=4000), False),
+    (
+        "STOP, 4000 points, quality test on level 2, library fusions off",
+        STOP.replace(points_per_level=4000, quality_level=2),
+        False,
+    ),
     ("STOP, 3000 points", STOP.replace(points_per_level=3000), True),
     ("STOP, 3000 points, library fusions off", STOP.replace(points_per_level=3000), False),
     ("STOP, 3 levels (4, 6, 10 steps)", STOP.replace(num_levels=3, iterations=(4, 6, 10)), True),
@@ -353,16 +360,6 @@ def bench_levers(pairs, repeats, levers=LEVERS):
     are interleaved (each round times cv2 and every lever once on every pair), so that the
     machine's drift, as large as the effects here, moves all of them alike; medians over the
     rounds. Returns [(label, block sizes, errors (pairs, 2), ms (pairs,))]."""
-    from introspect_jax.vo.tracking import _align
-
-    programs = {
-        True: jax.jit(_align, static_argnames=("cfg",)),
-        False: jax.jit(
-            _align,
-            static_argnames=("cfg",),
-            compiler_options=dict(NO_LIBRARY_FUSIONS),
-        ),
-    }
     calls, errors = [], []  # per row: one timed callable per pair
     cv_calls, cv_err = [], []
     for p in pairs:
@@ -377,15 +374,14 @@ def bench_levers(pairs, repeats, levers=LEVERS):
     calls.append(cv_calls)
     errors.append(cv_err)
     for _, cfg, lib in levers:
-        f, row_calls, row_err = programs[lib], [], []
+        f = functools.partial(align, config=cfg, library_fusions=lib)
+        row_calls, row_err = [], []
         for p in pairs:
             a = [jnp.asarray(x) for x in (p["image_ref"], _idepth(p["depth_ref"]), p["image_cur"])]
             K = jnp.asarray(p["K"], jnp.float32)
-            r = f(*a, K, None, None, cfg)
+            r = f(*a, K)
             row_err.append(pose_error(np.asarray(r.T_cur_ref), p["T_cur_ref"]))
-            row_calls.append(
-                lambda a=a, K=K, f=f, c=cfg: jax.block_until_ready(f(*a, K, None, None, c))
-            )
+            row_calls.append(lambda a=a, K=K, f=f: jax.block_until_ready(f(*a, K)))
         calls.append(row_calls)
         errors.append(row_err)
     times = np.zeros((len(calls), len(pairs), repeats))

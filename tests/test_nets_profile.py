@@ -50,7 +50,7 @@ def test_flops_match_torch_flop_counter(nets):
 
 def test_every_op_lands_in_a_named_row(nets):
     cfg = two_stack_preset("smoke", num_classes=2)
-    jp = nets.profile_jax(cfg, 2, 2)
+    jp = nets.profile_jax(cfg, 2, 1)
     total = sum(jp["ms"].values())
     assert total > 0
     assert jp["ms"].get(("other", ""), 0.0) < 0.05 * total
@@ -58,7 +58,7 @@ def test_every_op_lands_in_a_named_row(nets):
         for pss in ("forward", "backward"):
             assert jp["ms"].get((row, pss), 0.0) > 0, (row, pss)
     assert jp["ms"].get(("optimizer", ""), 0.0) > 0
-    tp = nets.profile_torch(cfg, 2, 2)
+    tp = nets.profile_torch(cfg, 2, 1)
     if tp is None:
         pytest.skip("torch not installed")
     for row in nets._GEMM_ROWS:

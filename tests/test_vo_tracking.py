@@ -73,11 +73,19 @@ def test_eager_jit_vmap_identical(pairs):
         "good_area": dict(rtol=0, atol=1e-3),
         "usage": dict(rtol=0, atol=1e-3),
     }
+    # library_fusions=False: the same function compiled with XLA's own emitters instead of
+    # YNNPACK's fusions (whose sums of products are fused multiply-adds): another program, so
+    # the same bounds.
+    own_batch = align_batch(refs, ids, curs, K, library_fusions=False)
     for i in range(len(names)):
         j = jitted(refs[i], ids[i], curs[i])
+        own = align(refs[i], ids[i], curs[i], K, library_fusions=False)
         for f in eager[i]._fields:
             want = np.asarray(getattr(eager[i], f))
-            for got in (np.asarray(getattr(j, f)), np.asarray(getattr(batch, f))[i]):
+            gots = (j, own, jax.tree.map(lambda x, i=i: x[i], own_batch))
+            for got in [np.asarray(getattr(g, f)) for g in gots] + [
+                np.asarray(getattr(batch, f))[i]
+            ]:
                 if f in tol:
                     np.testing.assert_allclose(got, want, err_msg=f, **tol[f])
                 elif f == "iterations":

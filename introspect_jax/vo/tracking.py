@@ -34,6 +34,7 @@ from jaxlie import SE3
 
 from introspect_jax.configs import Config
 from introspect_jax.geometry.camera import scale_intrinsics
+from introspect_jax.parallel import NO_LIBRARY_FUSIONS
 from introspect_jax.vo import photometric as ph
 
 _HI = jax.lax.Precision.HIGHEST
@@ -468,6 +469,8 @@ def _align(image_ref, idepth_ref, image_cur, K, idepth_var_ref, T_init, cfg: Ali
 
 
 _align_jit = jax.jit(_align, static_argnames=("cfg",))
+# The same program with XLA:CPU's YNNPACK library fusions off (``library_fusions=False``).
+_align_jit_own = jax.jit(_align, static_argnames=("cfg",), compiler_options=NO_LIBRARY_FUSIONS)
 
 
 def align(
@@ -479,6 +482,7 @@ def align(
     idepth_var_ref: ArrayLike | None = None,
     T_init: ArrayLike | None = None,
     config: AlignConfig | None = None,
+    library_fusions: bool = True,
 ) -> AlignResult:
     """Direct SE(3) alignment of ``image_cur`` to a reference image with inverse depth.
 
@@ -492,6 +496,11 @@ def align(
         ``config.default_idepth_var``.
       T_init: optional (4, 4) initial ``T_cur_ref`` (identity when None).
       config: :class:`AlignConfig` (defaults when None).
+      library_fusions: False compiles the eager call's program with XLA:CPU's YNNPACK library
+        fusions off (``parallel.NO_LIBRARY_FUSIONS``: XLA's own emitters; the same function,
+        other last bits; about a fifth less time per pair on the benchmark's 320x240 pairs,
+        ``benchmarks/vo.py --part levers``). Every pipeline keeps the default. Inside an
+        outer ``jit`` the outer program's options apply.
 
     Returns:
       :class:`AlignResult`. ``converged`` False says the tracking-lost test failed; the pose
@@ -528,7 +537,8 @@ def align(
     var = None if idepth_var_ref is None else jnp.asarray(idepth_var_ref)
     T0 = None if T_init is None else jnp.asarray(T_init)
     _check_inputs(image_ref, idepth_ref, image_cur, K, var, T0, cfg)
-    return _align_jit(image_ref, idepth_ref, image_cur, K, var, T0, cfg)
+    program = _align_jit if library_fusions or jax.default_backend() != "cpu" else _align_jit_own
+    return program(image_ref, idepth_ref, image_cur, K, var, T0, cfg)
 
 
 def align_batch(
@@ -540,8 +550,9 @@ def align_batch(
     idepth_vars_ref: ArrayLike | None = None,
     T_init: ArrayLike | None = None,
     config: AlignConfig | None = None,
+    library_fusions: bool = True,
 ) -> AlignResult:
-    """``vmap`` of :func:`align` over a batch of pairs.
+    """``vmap`` of :func:`align` over a batch of pairs (``library_fusions`` as there).
 
     Args:
       images_ref, idepths_ref, images_cur: float32 (B, H, W).
@@ -580,7 +591,9 @@ def align_batch(
     _check_values(
         (("images_ref", images_ref), ("images_cur", images_cur)), ("K", K), ("T_init", T0)
     )
-    return _align_batch_jit(images_ref, idepths_ref, images_cur, K, var, T0, cfg, k_axis)
+    own = not library_fusions and jax.default_backend() == "cpu"
+    program = _align_batch_jit_own if own else _align_batch_jit
+    return program(images_ref, idepths_ref, images_cur, K, var, T0, cfg, k_axis)
 
 
 def _align_batch(images_ref, idepths_ref, images_cur, K, var, T0, cfg, k_axis):
@@ -590,3 +603,6 @@ def _align_batch(images_ref, idepths_ref, images_cur, K, var, T0, cfg, k_axis):
 
 
 _align_batch_jit = jax.jit(_align_batch, static_argnames=("cfg", "k_axis"))
+_align_batch_jit_own = jax.jit(
+    _align_batch, static_argnames=("cfg", "k_axis"), compiler_options=NO_LIBRARY_FUSIONS
+)
