@@ -399,10 +399,13 @@ def profile_jax(cfg, batch: int, iters: int) -> dict:
         m["loss"].block_until_ready()
 
     wall = _median_time(run_step, iters)
-    folder = tempfile.mkdtemp(prefix="nets_profile_")
-    with jax.profiler.trace(folder, create_perfetto_trace=True):
-        for _ in range(iters):
-            run_step()
+    with tempfile.TemporaryDirectory(prefix="nets_profile_") as folder:
+        with jax.profiler.trace(folder, create_perfetto_trace=True):
+            for _ in range(iters):
+                run_step()
+        (trace,) = glob.glob(os.path.join(folder, "**", "*.trace.json.gz"), recursive=True)
+        with gzip.open(trace) as f:
+            events = json.load(f)["traceEvents"]
     # An unfused dot runs as an asynchronous Eigen task: its trace event closes when the task
     # is launched, so each is timed alone on its shapes instead (same precision, random data).
     alone = {}
@@ -416,9 +419,6 @@ def profile_jax(cfg, batch: int, iters: int) -> dict:
             )
         )
         alone[name] = 1e3 * _median_time(lambda f=f, a=a, b=b: f(a, b).block_until_ready(), 3)
-    (trace,) = glob.glob(os.path.join(folder, "**", "*.trace.json.gz"), recursive=True)
-    with gzip.open(trace) as f:
-        events = json.load(f)["traceEvents"]
     ms: dict[tuple[str, str], float] = collections.Counter()
     nbytes: dict[tuple[str, str], float] = collections.Counter()
     per_op: dict[str, float] = collections.Counter()

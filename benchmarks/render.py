@@ -65,12 +65,11 @@ def run(size: tuple[int, int], repeats: int, frames: int = 16) -> list[tuple]:
     for lib in (True, False):
         f = view_renderer(h, w, rcfg, library_fusions=lib)
         tag = "" if lib else ", library fusions off"
-        for what, views in (("mono RGB+depth", lambda P: P), ("stereo pair", None)):
+        for what, stereo in (("mono RGB+depth", False), ("stereo pair", True)):
             for batch in (1, 8):
-                if views is None:
-                    P = np.concatenate([T[:batch], stereo_poses(T[:batch], 0.12)])
-                else:
-                    P = T[:batch]
+                P = T[:batch]
+                if stereo:  # left and right views in one call
+                    P = np.concatenate([P, stereo_poses(P, 0.12)])
                 P = jnp.asarray(P, jnp.float32)
                 first, t = _time(lambda P=P, f=f: f(scene, P, K), repeats)
                 rows.append(

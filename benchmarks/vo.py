@@ -285,7 +285,7 @@ def main(argv=None):
     )
     if args.part in ("all", "pairs"):
         _pairs_part(args, size, gaps)
-    if args.part == "levers":  # not in "all": about 3 minutes of its own
+    if args.part == "levers":  # not in "all": about 2 minutes of its own
         _levers_part(args, size, gaps)
     if args.part in ("all", "sequences"):
         _sequences_part(args)

@@ -232,8 +232,8 @@ SINGLE_THREAD_XLA_FLAG = "--xla_cpu_multi_thread_eigen=false"
 # ``jax.jit(..., compiler_options=...)`` that compiles one program with XLA:CPU's YNNPACK
 # library fusions off (XLA's own emitters for every op; JAX 0.10 fuses reductions, dots and
 # convolutions into YNNPACK kernels by default). Same function, other last bits: the sums of
-# products of YNNPACK are fused multiply-adds. Used by ``world.render.view_renderer`` and the
-# alignment's levers in ``benchmarks/vo.py``.
+# products of YNNPACK are fused multiply-adds. ``world.render.view_renderer`` and
+# ``vo.tracking.align`` offer it as ``library_fusions=False``.
 NO_LIBRARY_FUSIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 

@@ -329,14 +329,17 @@ def view_renderer(height: int, width: int, cfg: RenderConfig, *, library_fusions
     over poses and jitted once per (image size, config).
 
     ``library_fusions=False`` compiles the renderer with XLA:CPU's YNNPACK fusions off (its own
-    loop emitters for every op). JAX 0.10 on CPU otherwise runs the many small reductions over
-    3-vectors (dot products of rays with axes) as YNNPACK kernels, about 60 % of a frame; off,
-    a 320x240 frame takes 2-3x less time here (benchmarks/render.py prints both). The images
-    then differ in their last bits (the YNNPACK sums of products are fused multiply-adds, XLA's
-    own are not): about 3 % of the pixels' radiance and depth move by an ulp or so, and a pixel
-    at a silhouette can change its surface. Every pipeline (datasets, flights) keeps the default
-    (True), the program its figures of record were rendered with: a closed-loop flight is
-    chaotic in such bits (docs/world.md). Other backends ignore the option.
+    loop emitters for every op, ``parallel.NO_LIBRARY_FUSIONS``). JAX 0.10 on CPU otherwise runs
+    the many small reductions over 3-vectors (rays against axes, normals against the sun) as
+    YNNPACK kernels, about 60 % of a frame: off, a 320x240 frame at batch 1 takes 27 ms instead
+    of 47 on the project's CPU (no gain at batch 8 or for stereo pairs; benchmarks/render.py
+    prints both). The images differ in their last bits (YNNPACK's sums of products are fused
+    multiply-adds, XLA's own are not): at 320x240 98 % of the depths are bit-identical and all
+    within 2e-4 relative, a few pixels in a million change surface at a silhouette, and texture
+    or shadow values jump where a hit point crosses a noise cell or a shadow edge. Every
+    pipeline (datasets, flights) keeps the default (True), the program its figures of record
+    were rendered with: a closed-loop flight is chaotic in such bits (measured in
+    docs/results.md, rendering). Other backends ignore the option.
     """
     single = functools.partial(render_view, height=height, width=width, cfg=cfg)
     options = None
