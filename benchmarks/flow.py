@@ -36,11 +36,12 @@ after a warm-up (compilation excluded), wall clock, this machine.
                                                   # TV-L1 speed-accuracy frontier, Middlebury
 
 Frontier (``--frontier``): ours on the four real Middlebury pairs over a grid of the settings
-that trade time for accuracy (scale step x warps x iterations per warp, with the pyramid as
-deep as ``min_size`` allows, and the depth of the pyramid at the default step), each setting's
-mean EPE against its mean time per pair, DIS medium and Farneback timed in the same run; the
-Pareto front is printed and, with ``--image``, plotted. The settings are chosen on these four
-pairs, the only real pairs with ground truth here: there is no held-out set behind the choice.
+that trade time for accuracy (scale step x warps x iterations per warp, the pyramid as deep
+as ``min_size`` allows; four of them stopping one level above full size, ``finest_level=1``),
+the presets and the derivative ablation, each setting's mean EPE against its mean time per
+pair, DIS medium and Farneback timed in the same run; the Pareto front is printed with each
+pair's EPE and, with ``--image``, plotted. The settings are chosen on these four pairs, the
+only real pairs with ground truth here: there is no held-out set behind the choice.
 """
 
 from __future__ import annotations
@@ -335,6 +336,8 @@ def middlebury_table(folder, repeats: int) -> dict | None:
         print(f"\n(Middlebury pairs not found under {folder}: real-data table skipped)")
         return None
     methods = [("ours TV-L1 (JAX)", ours_fn())]
+    methods.append(("ours TV-L1, fast preset", ours_fn(TVL1Config.fast())))
+    methods.append(("ours TV-L1, ipol preset (earlier default)", ours_fn(TVL1Config.ipol())))
     methods.append(("OpenCV DIS medium", dis_flow))
     methods.append(("OpenCV Farneback", farneback_flow))
     try:
@@ -409,17 +412,18 @@ def sweep(pairs, repeats, extra=()):
         return
     variants = {
         "defaults": base,
-        "iterations=10": base.replace(iterations=10),
-        "iterations=30": base.replace(iterations=30),
+        "fast preset": TVL1Config.fast(),
+        "ipol preset (the earlier default; the pipelines')": TVL1Config.ipol(),
+        'gradient="warped"': base.replace(gradient="warped"),
+        "derivative=3": base.replace(derivative=3),
+        "epsilon=0.01 (convergence test)": base.replace(epsilon=0.01),
+        "lambda_=0.15": base.replace(lambda_=0.15),
+        "iterations=20": base.replace(iterations=20),
         "warps=3": base.replace(warps=3),
-        "warps=7": base.replace(warps=7),
-        "epsilon=0 (fixed iterations)": base.replace(epsilon=0.0),
-        "lambda_=0.1": base.replace(lambda_=0.1),
-        "lambda_=0.25": base.replace(lambda_=0.25),
+        "scale_step=0.5": base.replace(scale_step=0.5),
         "no median": base.replace(median_filtering=False),
-        "scale_step=0.8 (OpenCV's)": base.replace(scale_step=0.8),
-        "OpenCV defaults (step 0.8, 300 it/warp)": base.replace(
-            scale_step=0.8, iterations=300, epsilon=0.01
+        "OpenCV defaults (IPOL scheme, step 0.8, 300 it/warp)": TVL1Config.ipol().replace(
+            scale_step=0.8, iterations=300, nscales=10
         ),
     }
     rows = []
@@ -429,22 +433,26 @@ def sweep(pairs, repeats, extra=()):
 
 
 FRONTIER_STEPS = (0.5, 0.65, 0.8)
-FRONTIER_WARPS = (1, 2, 3, 5, 8)
+FRONTIER_WARPS = (2, 3, 5, 8)
 FRONTIER_ITERATIONS = (5, 10, 20)
-FRONTIER_LEVELS = (2, 3, 4)  # at the default scale step, warps and iterations
+FRONTIER_FINEST = ((0.5, 3), (0.5, 5), (0.65, 3), (0.65, 5))  # (step, warps), finest level 1
 
 
 def frontier_settings() -> list[tuple[str, TVL1Config]]:
     """The frontier's grid: ``(label, config)``, the defaults first."""
     base = TVL1Config()
-    out = [("defaults", base)]
+    out = [("defaults", base), ("fast preset", TVL1Config.fast())]
+    out.append(("ipol preset (the earlier default)", TVL1Config.ipol()))
+    ablation = base.replace(gradient="warped", derivative=3)
+    out.append(('defaults, gradient="warped", derivative=3', ablation))
     for step in FRONTIER_STEPS:
         for warps in FRONTIER_WARPS:
             for it in FRONTIER_ITERATIONS:
-                c = base.replace(scale_step=step, warps=warps, iterations=it, nscales=64)
+                c = base.replace(scale_step=step, warps=warps, iterations=it)
                 out.append((f"step {step}, {warps} warps, {it} it", c))
-    for levels in FRONTIER_LEVELS:
-        out.append((f"{levels} levels", base.replace(nscales=levels)))
+    for step, warps in FRONTIER_FINEST:
+        c = base.replace(scale_step=step, warps=warps, finest_level=1)
+        out.append((f"step {step}, {warps} warps, 10 it, finest level 1", c))
     return out
 
 
@@ -467,60 +475,76 @@ def frontier(folder, repeats: int, image: str | None = None) -> dict | None:
         print(f"\n(Middlebury pairs not found under {folder}: frontier skipped)")
         return None
 
-    def measure(fn):
-        epes, times = [], []
-        for p in pairs:
-            flow, t = _timed(fn, p["f0"], p["f1"], repeats)
-            epes.append(float(np.linalg.norm(flow - p["gt"], axis=-1)[p["known"]].mean()))
-            times.append(t)
-        return float(np.mean(epes)), 1e3 * float(np.mean(times))
+    per_pair = {}
 
-    peers = {"OpenCV DIS medium": measure(dis_flow), "OpenCV Farneback": measure(farneback_flow)}
+    def measure(fn, label):
+        """(mean EPE, ms per pair, DIS's ms per pair timed beside it): after a warm-up call,
+        ``repeats`` rounds of one call of ``fn`` then one of DIS on each pair, medians; the
+        ratio of the two is what the machine's drift (up to half its speed) leaves alone."""
+        epes, times, dis_times = [], [], []
+        for p in pairs:
+            flow = np.asarray(fn(p["f0"], p["f1"]), np.float32)
+            ts: dict = {fn: [], dis_flow: []}
+            for _ in range(repeats):
+                for f in ts:
+                    t = time.perf_counter()
+                    f(p["f0"], p["f1"])
+                    ts[f].append(time.perf_counter() - t)
+            epes.append(float(np.linalg.norm(flow - p["gt"], axis=-1)[p["known"]].mean()))
+            times.append(float(np.median(ts[fn])))
+            dis_times.append(float(np.median(ts[dis_flow])))
+        per_pair[label] = epes
+        ms, dis_ms = 1e3 * float(np.mean(times)), 1e3 * float(np.mean(dis_times))
+        return dict(label=label, epe=float(np.mean(epes)), ms=ms, dis_ms=dis_ms, ratio=ms / dis_ms)
+
+    peers = {
+        "OpenCV DIS medium": measure(dis_flow, "OpenCV DIS medium"),
+        "OpenCV Farneback": measure(farneback_flow, "OpenCV Farneback"),
+    }
     settings = frontier_settings()
     print(
         f"\nTV-L1 frontier on the Middlebury pairs ({len(settings)} settings; mean EPE px over "
         f"the known pixels of the {len(pairs)} pairs, ms per pair = mean of the pairs' medians "
-        f"of {repeats} runs, compilation excluded)"
+        f"of {repeats} runs, compilation excluded; DIS medium timed beside each setting, call "
+        "for call, and the ratio taken to that)"
     )
     rows = []
     for label, cfg in tqdm(settings, desc="frontier", unit="setting"):
-        e, ms = measure(ours_fn(cfg))
+        row = measure(ours_fn(cfg), label)
         # Each setting is two new programs (one per image size); dropping the compiled ones
         # keeps a 50-setting grid within the process's memory maps (LLVM runs out otherwise).
         jax.clear_caches()
         levels = max(len(pyramid_shapes(*p["f0"].shape, cfg)) for p in pairs)
-        rows.append(dict(label=label, epe=e, ms=ms, levels=levels, config=cfg.to_dict()))
-    dis_e, dis_ms = peers["OpenCV DIS medium"]
-    print("| setting | levels | mean EPE | ms / pair | EPE / DIS | time / DIS |")
-    print("|---|--:|--:|--:|--:|--:|")
-    for label, (e, ms) in peers.items():
-        print(f"| {label} | | {e:.3f} | {ms:.1f} | {e / dis_e:.2f} | {ms / dis_ms:.2f} |")
-    for r in rows:
+        rows.append(row | dict(levels=levels, per_pair=per_pair[label], config=cfg.to_dict()))
+    dis_e = peers["OpenCV DIS medium"]["epe"]
+    print("| setting | levels | mean EPE | ms / pair | DIS ms beside | EPE / DIS | time / DIS |")
+    print("|---|--:|--:|--:|--:|--:|--:|")
+    for r in [*peers.values(), *rows]:
         print(
-            f"| {r['label']} | {r['levels']} | {r['epe']:.3f} | {r['ms']:.1f} | "
-            f"{r['epe'] / dis_e:.2f} | {r['ms'] / dis_ms:.2f} |"
+            f"| {r['label']} | {r.get('levels', '')} | {r['epe']:.3f} | {r['ms']:.1f} | "
+            f"{r['dis_ms']:.1f} | {r['epe'] / dis_e:.2f} | {r['ratio']:.2f} |"
         )
-    front = pareto([(r["ms"], r["epe"]) for r in rows])
-    print("\nPareto front (no setting is both faster and more accurate):")
-    print("| setting | mean EPE | ms / pair | EPE / DIS | time / DIS |")
-    print("|---|--:|--:|--:|--:|")
-    for i in front:
-        r = rows[i]
+    front = pareto([(r["ratio"], r["epe"]) for r in rows])
+    names = " | ".join(p["name"] for p in pairs)
+    print("\nPareto front in (time / DIS, EPE) (no setting is both faster and more accurate):")
+    print(f"| setting | mean EPE | ms / pair | EPE / DIS | time / DIS | {names} |")
+    print("|---|--:|--:|--:|--:|" + "--:|" * len(pairs))
+    for r in [peers["OpenCV DIS medium"], *(rows[i] for i in front)]:
         print(
             f"| {r['label']} | {r['epe']:.3f} | {r['ms']:.1f} | {r['epe'] / dis_e:.2f} | "
-            f"{r['ms'] / dis_ms:.2f} |"
+            f"{r['ratio']:.2f} | " + " | ".join(f"{x:.3f}" for x in per_pair[r["label"]]) + " |"
         )
-    # The issue's two targets, against DIS measured in this run.
-    for name, epe_max, time_max in (
-        ("accurate (EPE <= 0.85 x DIS at <= 3 x its time)", 0.85 * dis_e, 3.0 * dis_ms),
-        ("fast (EPE <= DIS at <= 1.5 x its time)", dis_e, 1.5 * dis_ms),
+    # The issue's two targets, against DIS timed beside each setting.
+    for name, epe_max, ratio_max in (
+        ("accurate (EPE <= 0.85 x DIS at <= 3 x its time)", 0.85 * dis_e, 3.0),
+        ("fast (EPE <= DIS at <= 1.5 x its time)", dis_e, 1.5),
     ):
-        ok = [r for r in rows if r["epe"] <= epe_max and r["ms"] <= time_max]
-        best = min(ok, key=lambda r: r["ms"])["label"] if ok else "none"
+        ok = [r for r in rows if r["epe"] <= epe_max and r["ratio"] <= ratio_max]
+        best = min(ok, key=lambda r: r["ratio"])["label"] if ok else "none"
         print(f"target {name}: {len(ok)} settings meet it; fastest: {best}")
     if image:
         _plot_frontier(rows, front, peers, image)
-    return {"peers": {k: dict(epe=e, ms=ms) for k, (e, ms) in peers.items()}, "settings": rows}
+    return {"peers": peers, "settings": rows}
 
 
 def _plot_frontier(rows, front, peers, path):
@@ -533,10 +557,10 @@ def _plot_frontier(rows, front, peers, path):
     colours = {step: c for step, c in zip(FRONTIER_STEPS, ("C0", "C1", "C2"), strict=True)}
     for step, c in colours.items():
         sel = [r for r in rows if r["config"]["scale_step"] == step and "warps" in r["label"]]
-        for warps, marker in zip(FRONTIER_WARPS, "v^so*", strict=True):
+        for warps, marker in zip(FRONTIER_WARPS, "^so*", strict=True):
             pts = [r for r in sel if r["config"]["warps"] == warps]
             ax.scatter(
-                [r["ms"] for r in pts],
+                [r["ratio"] for r in pts],
                 [r["epe"] for r in pts],
                 c=c,
                 marker=marker,
@@ -544,22 +568,25 @@ def _plot_frontier(rows, front, peers, path):
                 alpha=0.8,
                 label=f"step {step}" if warps == FRONTIER_WARPS[0] else None,
             )
-    lv = [r for r in rows if r["label"].endswith("levels")]
-    ax.scatter([r["ms"] for r in lv], [r["epe"] for r in lv], c="grey", marker="x", label="levels")
-    d = rows[0]
-    ax.scatter([d["ms"]], [d["epe"]], s=110, facecolors="none", edgecolors="k", label="defaults")
-    ax.plot([rows[i]["ms"] for i in front], [rows[i]["epe"] for i in front], "k-", lw=0.8)
-    dis_e, dis_ms = peers["OpenCV DIS medium"]
-    for (name, (e, ms)), m in zip(peers.items(), ("D", "P"), strict=True):
-        ax.scatter([ms], [e], c="red", marker=m, s=50, label=name)
-    ax.add_patch(plt.Rectangle((0, 0), 3 * dis_ms, 0.85 * dis_e, color="green", alpha=0.08, lw=0))
-    ax.add_patch(plt.Rectangle((0, 0), 1.5 * dis_ms, dis_e, color="blue", alpha=0.06, lw=0))
+    lv = [r for r in rows if r["label"].endswith("finest level 1")]
+    ax.scatter(
+        [r["ratio"] for r in lv], [r["epe"] for r in lv], c="grey", marker="x", label="finest 1"
+    )
+    marks = zip(rows[:3], ("k", "m", "brown"), ("defaults", "fast", "ipol"), strict=True)
+    for r, edge, name in marks:
+        ax.scatter([r["ratio"]], [r["epe"]], s=110, facecolors="none", edgecolors=edge, label=name)
+    ax.plot([rows[i]["ratio"] for i in front], [rows[i]["epe"] for i in front], "k-", lw=0.8)
+    dis_e = peers["OpenCV DIS medium"]["epe"]
+    for (name, r), m in zip(peers.items(), ("D", "P"), strict=True):
+        ax.scatter([r["ratio"]], [r["epe"]], c="red", marker=m, s=50, label=name)
+    ax.add_patch(plt.Rectangle((0.5, 0), 2.5, 0.85 * dis_e, color="green", alpha=0.08, lw=0))
+    ax.add_patch(plt.Rectangle((0.5, 0), 1.0, dis_e, color="blue", alpha=0.06, lw=0))
     ax.set_xscale("log")
-    ax.set_xlabel("ms per pair (this machine)")
+    ax.set_xlabel("time per pair / DIS medium's, timed beside it (this machine)")
     ax.set_ylabel("mean EPE, px (Middlebury, 4 pairs)")
-    top = max([r["epe"] for r in rows] + [e for e, _ in peers.values()]) * 1.05
+    top = max([r["epe"] for r in rows] + [r["epe"] for r in peers.values()]) * 1.05
     ax.set_ylim(0.8 * min(min(r["epe"] for r in rows), 0.85 * dis_e), top)
-    ax.set_title("TV-L1 speed-accuracy (markers: 1/2/3/5/8 warps); boxes: the targets")
+    ax.set_title("TV-L1 speed-accuracy (markers: 2/3/5/8 warps); boxes: the targets")
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     fig.savefig(path)

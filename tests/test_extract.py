@@ -98,6 +98,31 @@ def test_extract_store_reports_corrupt_video_and_skips_done(tmp_path, capsys):
     assert (out / "class_0" / "v_0" / "flow_x_00001.png").stat().st_mtime_ns == mtime
 
 
+def test_markers_from_before_the_new_tvl1_fields_keep_their_meaning(tmp_path):
+    from introspect_jax.data.flow_store import _stale
+
+    def marker(cfg, drop=()):
+        d = cfg.to_dict()
+        for k in drop:
+            del d["tvl1"][k]
+        folder = tmp_path / "v"
+        folder.mkdir(exist_ok=True)
+        codec.mark_complete(
+            folder, num_flows=0, height=H, width=W, bound=20.0, fmt="png", source_id="s", config=d
+        )
+        return folder
+
+    old_fields = ("gradient", "derivative", "finest_level")
+    pipeline = ExtractConfig()  # the pipelines' default: the IPOL scheme of record
+    assert pipeline.tvl1 == TVL1Config.ipol()
+    # A marker written before the fields existed, by the same settings: still current.
+    assert _stale(marker(pipeline, old_fields), "s", pipeline) is None
+    # The same marker against the library's newer default scheme: made otherwise, redone.
+    mixed = ExtractConfig(tvl1=TVL1Config.ipol().replace(gradient="mixed", derivative=5))
+    assert "tvl1" in _stale(marker(pipeline, old_fields), "s", mixed)
+    assert _stale(marker(mixed), "s", mixed) is None
+
+
 def test_extract_sequences_in_process(tmp_path):
     seqs = demo_sequences(num=2, frames=3, size=(48, 32))
     short = demo_sequences(num=1, frames=1, size=(48, 32))[0]

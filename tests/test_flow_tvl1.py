@@ -175,14 +175,26 @@ def test_errors_name_the_argument():
 def test_config_json_round_trip_and_pyramid():
     cfg = TVL1Config(iterations=7, scale_step=0.6)
     assert TVL1Config.from_json(cfg.to_json()) == cfg
-    assert pyramid_shapes(240, 320, TVL1Config()) == [
+    assert pyramid_shapes(240, 320, TVL1Config.ipol()) == [
         (240, 320),
         (120, 160),
         (60, 80),
         (30, 40),
         (15, 20),
     ]
-    assert pyramid_shapes(240, 320, TVL1Config(min_size=16)) == [
+    # The default: step 0.65, rounded, down to 8 px, at most 10 levels.
+    assert pyramid_shapes(240, 320, TVL1Config()) == [
+        (240, 320),
+        (156, 208),
+        (101, 135),
+        (66, 88),
+        (43, 57),
+        (28, 37),
+        (18, 24),
+        (12, 16),
+        (8, 10),
+    ]
+    assert pyramid_shapes(240, 320, TVL1Config(scale_step=0.5, min_size=16)) == [
         (240, 320),
         (120, 160),
         (60, 80),
@@ -193,6 +205,41 @@ def test_config_json_round_trip_and_pyramid():
         (80, 80),
         (64, 64),
     ]
+
+
+def test_config_dicts_from_before_the_new_fields_mean_the_old_scheme():
+    old = TVL1Config.ipol().to_dict()
+    for k in ("gradient", "derivative", "finest_level"):
+        del old[k]
+    assert TVL1Config.from_dict(old) == TVL1Config.ipol()
+    # A partial dict (a user's overrides) takes the current defaults for what it leaves out.
+    assert TVL1Config.from_dict({"warps": 3}) == TVL1Config(warps=3)
+    with pytest.raises(ValueError, match="gradient"):
+        TVL1Config(gradient="sobel")
+    with pytest.raises(ValueError, match="derivative"):
+        TVL1Config(derivative=4)
+    assert TVL1Config.fast().warps < TVL1Config().warps
+
+
+def test_finest_level_solves_coarser_and_upsamples():
+    f0, f1, gt, inside = make_pair(lambda x, y: (2.4 + 0 * x, 1.3 + 0 * y))
+    cfg = SMALL.replace(finest_level=1)
+    flow = np.asarray(tvl1_jit(f0, f1, config=cfg))
+    assert flow.shape == (H, W, 2)
+    assert epe(flow, gt, inside) < 0.2  # a smooth field: half resolution loses little
+    # Beyond the pyramid's depth it stops at the coarsest level.
+    deep = np.asarray(tvl1_jit(f0, f1, config=SMALL.replace(finest_level=9)))
+    assert deep.shape == (H, W, 2) and np.all(np.isfinite(deep))
+
+
+def test_five_point_derivative_matches_scipy():
+    rng = np.random.default_rng(4)
+    img = rng.random((13, 17)).astype(np.float32)
+    taps = np.array([1, -8, 0, 8, -1], np.float64) / 12
+    for got, axis in zip(tvl1_mod._centred_gradient(jnp.asarray(img), 5), (1, 0), strict=True):
+        # correlate1d: out[i] = sum_k taps[k] x[i + k - 2], border replicated
+        ref = scipy.ndimage.correlate1d(img.astype(np.float64), taps, axis=axis, mode="nearest")
+        np.testing.assert_allclose(np.asarray(got), ref, atol=1e-6)
 
 
 # --- the parts against independent references -------------------------------------------------
@@ -250,18 +297,30 @@ def test_sample_clamped_matches_scipy_map_coordinates():
 
 
 def _numpy_warp_reference(i0, i1, u, cfg, iterations):
-    """One TV-L1 warp at one scale, a plain NumPy transcription of IPOL's loop (float64)."""
+    """One TV-L1 warp at one scale, a plain NumPy transcription of IPOL's loop (float64), with
+    the derivative of ``cfg.gradient`` / ``cfg.derivative`` (scipy's filters)."""
     h, w = i0.shape
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    p = np.pad(i1, 1, mode="edge")
-    i1x, i1y = 0.5 * (p[1:-1, 2:] - p[1:-1, :-2]), 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
+    taps = np.array([-0.5, 0, 0.5]) if cfg.derivative == 3 else np.array([1, -8, 0, 8, -1]) / 12
+
+    def deriv(a):
+        d = [scipy.ndimage.correlate1d(a, taps, axis=ax, mode="nearest") for ax in (1, 0)]
+        return d[0], d[1]
+
     xw, yw = xs + u[..., 0], ys + u[..., 1]
     inside = (xw >= 0) & (xw <= w - 1) & (yw >= 0) & (yw <= h - 1)
     coords = [np.clip(yw, 0, h - 1), np.clip(xw, 0, w - 1)]
-    warp = [
-        scipy.ndimage.map_coordinates(a, coords, order=1, mode="nearest") for a in (i1, i1x, i1y)
-    ]
-    i1w, gx, gy = warp[0], warp[1] * inside, warp[2] * inside
+
+    def sample(a):
+        return scipy.ndimage.map_coordinates(a, coords, order=1, mode="nearest")
+
+    i1w = sample(i1)
+    if cfg.gradient == "warped":
+        gx, gy = (sample(d) for d in deriv(i1))
+    else:
+        (ax, ay), (bx, by) = deriv(i1w), deriv(i0)
+        gx, gy = 0.5 * (ax + bx), 0.5 * (ay + by)
+    gx, gy = gx * inside, gy * inside
     g2 = gx**2 + gy**2
     rho_c = np.where(inside, i1w - gx * u[..., 0] - gy * u[..., 1] - i0, 0)
     lt, taut = cfg.lambda_ * cfg.theta, cfg.tau / cfg.theta
@@ -305,22 +364,25 @@ def _numpy_warp_reference(i0, i1, u, cfg, iterations):
     return np.stack([u1, u2], -1)
 
 
-def test_one_warp_matches_numpy_transcription_of_ipol():
+@pytest.mark.parametrize(
+    "cfg",
+    [TVL1Config.ipol().replace(epsilon=0.0, iterations=6), TVL1Config(iterations=6)],
+    ids=["ipol-warped-3tap", "default-mixed-5tap"],
+)
+def test_one_warp_matches_numpy_transcription_of_ipol(cfg):
     f0, f1, _, _ = make_pair(lambda x, y: (1.2 + 0 * x, -0.8 + 0 * y), h=20, w=24, seed=3)
     i0, i1 = f0.astype(np.float64) * 255, f1.astype(np.float64) * 255
-    cfg = TVL1Config(epsilon=0.0, iterations=6)
     u0 = np.full((20, 24, 2), 0.3)
     ref = _numpy_warp_reference(i0, i1, u0, cfg, 6)
     zeros = jnp.zeros((20, 24), jnp.float32)
-    i1j = jnp.asarray(i1, jnp.float32)
-    gx, gy = tvl1_mod._centred_gradient(i1j)
-    got, _ = tvl1_mod._solve_warp(
-        jnp.asarray(i0, jnp.float32), i1j, gx, gy, jnp.asarray(u0, jnp.float32), (zeros,) * 4, cfg
-    )
+    i0j, i1j = jnp.asarray(i0, jnp.float32), jnp.asarray(i1, jnp.float32)
+    gx, gy = tvl1_mod._centred_gradient(i1j if cfg.gradient == "warped" else i0j, cfg.derivative)
+    u0j = jnp.asarray(u0, jnp.float32)
+    got, _ = tvl1_mod._solve_warp(i0j, i1j, gx, gy, (u0j[..., 0], u0j[..., 1]), (zeros,) * 4, cfg)
     # float32 vs float64 on intensities 0-255: rho rounds by ~5e-5. The thresholding step's
     # gain 1/|grad| is capped by its +-lt|grad| range, so at near-flat pixels the flow may move
-    # by up to sqrt(2 lt 5e-5) ~ 2e-3 (lt = lambda theta); elsewhere ~1e-5.
-    np.testing.assert_allclose(np.asarray(got), ref, atol=2e-3)
+    # by up to sqrt(2 lt 5e-5) ~ 2e-3 (lt = lambda theta, 0.075 at lambda 0.25); elsewhere ~1e-5.
+    np.testing.assert_allclose(np.stack(got, -1), ref, atol=3e-3)
 
 
 # --- compute_flow -----------------------------------------------------------------------------

@@ -67,8 +67,10 @@ class ExtractConfig(Config):
 
     # Flow method: "tvl1" (ours, JAX), "dis" or "farneback" (OpenCV).
     method: str = "tvl1"
-    # TV-L1 parameters (method "tvl1").
-    tvl1: TVL1Config = dataclasses.field(default_factory=TVL1Config)
+    # TV-L1 parameters (method "tvl1"). The pipelines keep the scheme every stored dataset,
+    # trained network and figure of record was made with (``TVL1Config.ipol()``), not the
+    # library's newer default, which is faster and more accurate on Middlebury (issue 20).
+    tvl1: TVL1Config = dataclasses.field(default_factory=TVL1Config.ipol)
     # Clipping bound of the uint8 encoding, pixels.
     bound: float = codec.DEFAULT_BOUND
     # Flow image format: "jpg" (dense_flow's) or "png" (lossless).
@@ -158,7 +160,12 @@ def _stale(folder: Path, source_id: str, config: ExtractConfig) -> str | None:
         return ""
     if meta.get("source_id") != source_id:
         return f"made from other data (identity {meta.get('source_id')} -> {source_id})"
-    old = _content_settings(meta.get("config") or {})
+    old = meta.get("config") or {}
+    try:  # through the config class: a dict from an older version reads as it was meant
+        old = ExtractConfig.from_dict(old).to_dict()
+    except (TypeError, ValueError):
+        pass  # compared as written: it differs
+    old = _content_settings(old)
     new = _content_settings(config.to_dict())
     if old != new:
         keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))

@@ -5,22 +5,37 @@ flow", DAGM 2007) as written out by Sánchez, Meinhardt-Llopis and Facciolo ("TV
 Estimation", IPOL 2013), with the median filtering of the flow between warps that OpenCV's
 ``DualTVL1OpticalFlow`` adds. Per scale, coarse to fine, and per warp:
 
-1. warp ``I1`` and its centred gradient with the current flow ``u0`` (bilinear, border clamped)
-   and linearise the residual ``rho(u) = I1(x + u0) + grad I1 . (u - u0) - I0``;
-2. iterate (at most ``iterations`` times, or until the mean squared change of ``u`` is below
-   ``epsilon**2`` px^2): the thresholding step ``v = TH(u)`` that solves the point-wise data
-   term, the primal step ``u = v + theta div p`` and the dual step with its projection
-   ``p = (p + tau/theta grad u) / (1 + tau/theta |grad u|)``;
+1. linearise the residual at the current flow ``u0``:
+   ``rho(u) = I1(x + u0) + g . (u - u0) - I0`` with ``I1`` sampled bilinearly (border
+   clamped) and ``g`` its spatial derivative, taken one of two ways (``gradient``):
+   ``"mixed"`` (the default) differentiates the warped ``I1(x + u0)`` and averages it with the
+   derivative of ``I0`` (Sun, Roth and Black, "A quantitative analysis of current practices in
+   optical flow estimation and the principles behind them", IJCV 2014: one image sampled per
+   warp instead of three), ``"warped"`` samples ``I1``'s own derivative at ``x + u0`` (IPOL,
+   OpenCV); derivatives by central differences (``derivative=3``) or the 5-point filter
+   ``[1, -8, 0, 8, -1] / 12`` (``derivative=5``, the default);
+2. iterate ``iterations`` times (or until the mean squared change of ``u`` is below
+   ``epsilon**2`` px^2, when ``epsilon > 0``): the thresholding step ``v = TH(u)`` that solves
+   the point-wise data term, the primal step ``u = v + theta div p`` and the dual step with its
+   projection ``p = (p + tau/theta grad u) / (1 + tau/theta |grad u|)``;
 3. 3x3 median filter of ``u`` (a min/max sorting network, not ``jnp.median``).
+
+Defaults (issue 20, measured on the four real Middlebury pairs with ground truth against
+OpenCV DIS, docs/flow.md): the mixed 5-point derivatives, ``lambda_ = 0.25``, a pyramid of
+step 0.65 down to 8 px, 5 warps x 10 iterations, no convergence test. :meth:`TVL1Config.fast`
+is the speed end of the same frontier. :meth:`TVL1Config.ipol` is the scheme and the settings
+this module had before (IPOL's warped derivatives, central differences, ``lambda_ = 0.15``,
+halving pyramid): the flow every stored dataset, trained network and figure of record of the
+project was computed with; the pipelines' ``ExtractConfig`` keeps it (data/flow_store.py).
 
 Units: the parameters have OpenCV's names and OpenCV's scale. Frames come in as float grey in
 [0, 1] and are multiplied by 255 inside, so ``lambda_`` weighs residuals in grey levels 0..255
 exactly as OpenCV's ``lambda`` does (scikit-image's ``attachment`` on [0, 1] images equals
 ``255 * lambda_``: its default 15 is ``lambda_ = 0.059``). ``epsilon`` is in pixels.
 
-Everything runs a bounded number of iterations inside ``lax.while_loop``; under ``vmap`` the
-loop runs until the slowest pair of the batch has converged and the others keep their values,
-so batched and single results agree.
+Everything runs a bounded number of iterations inside ``lax`` loops; under ``vmap`` a
+convergence test (``epsilon > 0``) runs until the slowest pair of the batch has converged and
+the others keep their values, so batched and single results agree.
 """
 
 from __future__ import annotations
@@ -38,16 +53,26 @@ from introspect_jax.flow.warp import pixel_coordinates, sample_clamped
 from introspect_jax.image import rgb_to_grey
 
 _GRAD_IS_ZERO = 1e-10  # |grad I1|^2 below this (grey levels^2) counts as no gradient (IPOL)
+# The fields of a TVL1Config dict written before ``gradient``, ``derivative``, ``finest_level``.
+_FIELDS_BEFORE_ISSUE_20 = frozenset(
+    ("tau", "lambda_", "theta", "nscales", "warps", "epsilon", "iterations", "scale_step")
+    + ("median_filtering", "min_size")
+)
 
 
 @dataclasses.dataclass(frozen=True)
 class TVL1Config(Config):
     """TV-L1 parameters, named and scaled as OpenCV's ``DualTVL1OpticalFlow``.
 
-    The defaults were chosen by measurement on 320x240 pairs (docs/flow.md, benchmarks/flow.py):
-    OpenCV's own defaults (scale step 0.8, 10 x 30 iterations per warp) are slow and, at
-    320x240, fail on large motions; a halving pyramid with fewer, converged iterations is both
-    faster and more accurate there.
+    The defaults were chosen on the speed-accuracy frontier of the four real Middlebury pairs
+    with ground truth (``python benchmarks/flow.py --frontier``; docs/flow.md): there is no
+    other real set with ground truth here, so they are chosen on the pairs they are reported
+    on (the frontier also reports each choice's leave-one-pair-out error). OpenCV's own defaults
+    (scale step 0.8, 10 x 30 iterations per warp, lambda 0.15) are several times slower.
+
+    A dict from :meth:`to_dict` written before ``gradient``, ``derivative`` and
+    ``finest_level`` existed has none of them and means the scheme of its time:
+    :meth:`from_dict` reads it as ``"warped"``, 3 and 0.
     """
 
     RANGES: ClassVar[dict[str, str]] = {
@@ -60,29 +85,63 @@ class TVL1Config(Config):
         "iterations": ">= 1",
         "scale_step": "(0, 1)",
         "min_size": ">= 2",
+        "finest_level": ">= 0",
     }
 
     # Time step of the dual update; the scheme is stable for tau <= 0.25.
     tau: float = 0.25
     # Weight of the data term, for grey levels in 0..255 (OpenCV's scale). Smaller = smoother.
-    lambda_: float = 0.15
+    lambda_: float = 0.25
     # Tightness of the coupling between u and the auxiliary field v.
     theta: float = 0.3
     # Largest number of pyramid levels (fewer if the coarsest would be below ``min_size``).
-    nscales: int = 5
+    nscales: int = 10
     # Warps (re-linearisations of the data term) per scale.
     warps: int = 5
     # Stop a warp's iterations once the mean squared change of u is below epsilon^2 (px^2);
-    # 0 runs exactly ``iterations`` iterations.
-    epsilon: float = 0.01
+    # 0 (the default) runs exactly ``iterations`` iterations, with no reduction per iteration.
+    epsilon: float = 0.0
     # Largest number of primal-dual iterations per warp.
     iterations: int = 10
     # Size ratio between neighbouring pyramid levels, in (0, 1).
-    scale_step: float = 0.5
+    scale_step: float = 0.65
     # 3x3 median filter of the flow after every warp (OpenCV: medianFiltering).
     median_filtering: bool = True
     # Smaller side of the coarsest level, pixels, at least this.
     min_size: int = 8
+    # The data term's spatial derivative: "mixed" (of the warped I1, averaged with I0's) or
+    # "warped" (I1's own derivative, warped: IPOL and OpenCV). See the module docstring.
+    gradient: str = "mixed"
+    # Derivative filter taps: 3 (central difference) or 5 ([1, -8, 0, 8, -1] / 12).
+    derivative: int = 5
+    # Finest level solved: 0 = full size; k > 0 solves down to level k and upsamples its flow
+    # to full size (DIS's ``finest_scale``; the fast end of the frontier).
+    finest_level: int = 0
+
+    @classmethod
+    def ipol(cls) -> TVL1Config:
+        """The IPOL/OpenCV scheme with this module's earlier defaults: the flow of record."""
+        return cls(
+            lambda_=0.15,
+            nscales=5,
+            epsilon=0.01,
+            scale_step=0.5,
+            min_size=8,
+            gradient="warped",
+            derivative=3,
+        )
+
+    @classmethod
+    def fast(cls) -> TVL1Config:
+        """The fast end of the Middlebury frontier (docs/flow.md): 3 warps, halving pyramid."""
+        return cls(scale_step=0.5, warps=3)
+
+    @classmethod
+    def from_dict(cls, data, *, _where=None):
+        data = dict(data)
+        if set(data) == _FIELDS_BEFORE_ISSUE_20:  # a whole dict written before the new fields
+            data.update(gradient="warped", derivative=3, finest_level=0)
+        return super().from_dict(data, _where=_where)
 
     def __post_init__(self):
         if not 0.0 < self.scale_step < 1.0:
@@ -95,6 +154,12 @@ class TVL1Config(Config):
                 raise ValueError(f"TVL1Config.{name} must be >= 1, got {getattr(self, name)}")
         if self.epsilon < 0:
             raise ValueError(f"TVL1Config.epsilon must be >= 0, got {self.epsilon}")
+        if self.gradient not in ("mixed", "warped"):
+            raise ValueError(
+                f"TVL1Config.gradient must be 'mixed' or 'warped', got {self.gradient!r}"
+            )
+        if self.derivative not in (3, 5):
+            raise ValueError(f"TVL1Config.derivative must be 3 or 5, got {self.derivative}")
 
 
 def to_grey(image: ArrayLike, name: str = "image") -> jax.Array:
@@ -138,10 +203,19 @@ def _divergence(px: jax.Array, py: jax.Array) -> jax.Array:
     return dx + dy
 
 
-def _centred_gradient(image: jax.Array) -> tuple[jax.Array, jax.Array]:
-    p = jnp.pad(image, 1, mode="edge")
-    gx = 0.5 * (p[1:-1, 2:] - p[1:-1, :-2])
-    gy = 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
+def _centred_gradient(image: jax.Array, taps: int = 3) -> tuple[jax.Array, jax.Array]:
+    """Spatial derivative, border replicated: ``[-1, 0, 1] / 2`` (3 taps) or
+    ``[1, -8, 0, 8, -1] / 12`` (5 taps)."""
+    if taps == 3:
+        p = jnp.pad(image, 1, mode="edge")
+        gx = 0.5 * (p[1:-1, 2:] - p[1:-1, :-2])
+        gy = 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
+        return gx, gy
+    p = jnp.pad(image, 2, mode="edge")
+    r = p[2:-2]  # rows of the image, columns padded
+    c = p[:, 2:-2]
+    gx = (r[:, :-4] - 8.0 * r[:, 1:-3] + 8.0 * r[:, 3:-1] - r[:, 4:]) * (1.0 / 12.0)
+    gy = (c[:-4] - 8.0 * c[1:-3] + 8.0 * c[3:-1] - c[4:]) * (1.0 / 12.0)
     return gx, gy
 
 
@@ -203,20 +277,29 @@ def _resize(image: jax.Array, shape: tuple[int, int]) -> jax.Array:
     return jax.image.resize(image, shape, method="linear", antialias=True)
 
 
-def _solve_warp(i0, i1, i1x, i1y, u, p, config: TVL1Config):
-    """One warp: linearise at ``u`` and run the primal-dual iterations."""
+def _solve_warp(i0, i1, ix, iy, u, p, config: TVL1Config):
+    """One warp: linearise at ``u = (u1, u2)`` and run the primal-dual iterations.
+
+    ``ix, iy``: the derivatives of ``I1`` (``gradient="warped"``) or of ``I0`` (``"mixed"``).
+    """
     h, w = i0.shape
     xs, ys = pixel_coordinates(h, w)
-    xw, yw = xs + u[..., 0], ys + u[..., 1]
-    sampled = sample_clamped(jnp.stack([i1, i1x, i1y], axis=-1), xw, yw)
+    u1, u2 = u
+    xw, yw = xs + u1, ys + u2
+    if config.gradient == "warped":
+        sampled = sample_clamped(jnp.stack([i1, ix, iy], axis=-1), xw, yw)
+        i1w, gx, gy = sampled[..., 0], sampled[..., 1], sampled[..., 2]
+    else:
+        i1w = sample_clamped(i1, xw, yw)
+        wx, wy = _centred_gradient(i1w, config.derivative)
+        gx, gy = 0.5 * (wx + ix), 0.5 * (wy + iy)
     # Points warped out of the image have no data: there the data term is switched off and
     # the flow follows from its neighbours through the TV term alone.
     inside = (xw >= 0) & (xw <= w - 1.0) & (yw >= 0) & (yw <= h - 1.0)
-    i1w = sampled[..., 0]
-    gx = jnp.where(inside, sampled[..., 1], 0.0)
-    gy = jnp.where(inside, sampled[..., 2], 0.0)
+    gx = jnp.where(inside, gx, 0.0)
+    gy = jnp.where(inside, gy, 0.0)
     grad2 = gx * gx + gy * gy
-    rho_c = jnp.where(inside, i1w - gx * u[..., 0] - gy * u[..., 1] - i0, 0.0)
+    rho_c = jnp.where(inside, i1w - gx * u1 - gy * u2 - i0, 0.0)
     l_t = config.lambda_ * config.theta
     lt_grad2 = l_t * grad2
     inv_grad2 = jnp.where(grad2 > _GRAD_IS_ZERO, 1.0 / jnp.maximum(grad2, _GRAD_IS_ZERO), 0.0)
@@ -224,15 +307,14 @@ def _solve_warp(i0, i1, i1x, i1y, u, p, config: TVL1Config):
     theta = config.theta
     eps2 = float(config.epsilon) ** 2
 
-    def body(state):
-        n, _, u1, u2, p11, p12, p21, p22 = state
+    def step(s):
+        u1, u2, p11, p12, p21, p22 = s
         rho = rho_c + gx * u1 + gy * u2
         coef = jnp.where(rho < -lt_grad2, l_t, jnp.where(rho > lt_grad2, -l_t, -rho * inv_grad2))
         v1 = u1 + coef * gx
         v2 = u2 + coef * gy
         n1 = v1 + theta * _divergence(p11, p12)
         n2 = v2 + theta * _divergence(p21, p22)
-        err = jnp.mean((n1 - u1) ** 2 + (n2 - u2) ** 2)
         u1x, u1y = _forward_gradient(n1)
         u2x, u2y = _forward_gradient(n2)
         ng1 = 1.0 + taut * jnp.sqrt(u1x * u1x + u1y * u1y)
@@ -241,32 +323,49 @@ def _solve_warp(i0, i1, i1x, i1y, u, p, config: TVL1Config):
         p12 = (p12 + taut * u1y) / ng1
         p21 = (p21 + taut * u2x) / ng2
         p22 = (p22 + taut * u2y) / ng2
-        return n + 1, err, n1, n2, p11, p12, p21, p22
+        return n1, n2, p11, p12, p21, p22
 
-    def cond(state):
-        return (state[0] < config.iterations) & (state[1] > eps2)
+    s = (u1, u2, *p)
+    if eps2 == 0.0:  # a fixed count: no reduction per iteration
+        s = jax.lax.fori_loop(0, config.iterations, lambda _, s: step(s), s)
+    else:
 
-    state = (jnp.int32(0), jnp.float32(jnp.inf), u[..., 0], u[..., 1], *p)
-    state = jax.lax.while_loop(cond, body, state)
-    u = jnp.stack([state[2], state[3]], axis=-1)
-    return u, tuple(state[4:])
+        def body(state):
+            n, _, s = state
+            new = step(s)
+            err = jnp.mean((new[0] - s[0]) ** 2 + (new[1] - s[1]) ** 2)
+            return n + 1, err, new
+
+        def cond(state):
+            return (state[0] < config.iterations) & (state[1] > eps2)
+
+        s = jax.lax.while_loop(cond, body, (jnp.int32(0), jnp.float32(jnp.inf), s))[2]
+    return (s[0], s[1]), tuple(s[2:])
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def _solve_level(i0, i1, i1x, i1y, u, p, config: TVL1Config):
+def _solve_level(i0, i1, ix, iy, u, p, config: TVL1Config):
     """All warps of one level, each followed by the 3x3 median (a loop, not unrolled).
 
-    Jitted on its own so that eager calls of :func:`tvl1` compile it once per level shape
-    (under an outer ``jit`` or ``vmap`` it is inlined).
+    ``u`` is the pair of planes ``(u1, u2)``. Jitted on its own so that eager calls of
+    :func:`tvl1` compile it once per level shape (under an outer ``jit`` or ``vmap`` it is
+    inlined).
     """
 
     def one_warp(_, carry):
-        u, p = _solve_warp(i0, i1, i1x, i1y, carry[0], carry[1], config)
+        u, p = _solve_warp(i0, i1, ix, iy, carry[0], carry[1], config)
         if config.median_filtering:
-            u = median3x3(u)
+            u = (median3x3(u[0]), median3x3(u[1]))
         return u, p
 
     return jax.lax.fori_loop(0, config.warps, one_warp, (u, p))
+
+
+def _upsample_flow(u: jax.Array, shape: tuple[int, int]) -> jax.Array:
+    """(h, w, 2) flow resized to ``shape`` with its vectors scaled to the new pixels."""
+    (hc, wc), (hf, wf) = u.shape[:2], shape
+    u = _resize(u, (hf, wf, 2))
+    return u * jnp.array([[[wf / wc, hf / hc]]], jnp.float32)
 
 
 def tvl1(frame0: ArrayLike, frame1: ArrayLike, *, config: TVL1Config | None = None) -> jax.Array:
@@ -309,16 +408,19 @@ def tvl1(frame0: ArrayLike, frame1: ArrayLike, *, config: TVL1Config | None = No
         pyr1.append(_resize(pyr1[-1], shape))
 
     u = jnp.zeros((*shapes[-1], 2), jnp.float32)
-    for level in range(len(shapes) - 1, -1, -1):
+    finest = min(config.finest_level, len(shapes) - 1)
+    for level in range(len(shapes) - 1, finest - 1, -1):
         l0, l1 = pyr0[level], pyr1[level]
         if u.shape[:2] != l0.shape:
-            (hc, wc), (hf, wf) = u.shape[:2], l0.shape
-            u = _resize(u, (hf, wf, 2))
-            u = u * jnp.array([[[wf / wc, hf / hc]]], jnp.float32)
-        l1x, l1y = _centred_gradient(l1)
+            u = _upsample_flow(u, l0.shape)
+        # "warped": I1's derivative, sampled at each warp; "mixed": I0's, averaged in there.
+        ix, iy = _centred_gradient(l1 if config.gradient == "warped" else l0, config.derivative)
         zeros = jnp.zeros(l0.shape, jnp.float32)
         p = (zeros, zeros, zeros, zeros)
-        u, p = _solve_level(l0, l1, l1x, l1y, u, p, config)
+        (u1, u2), p = _solve_level(l0, l1, ix, iy, (u[..., 0], u[..., 1]), p, config)
+        u = jnp.stack([u1, u2], axis=-1)
+    if u.shape[:2] != i0.shape:
+        u = _upsample_flow(u, i0.shape)
     return u.astype(jnp.float32)
 
 
