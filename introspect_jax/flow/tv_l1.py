@@ -67,8 +67,9 @@ class TVL1Config(Config):
     The defaults were chosen on the speed-accuracy frontier of the four real Middlebury pairs
     with ground truth (``python benchmarks/flow.py --frontier``; docs/flow.md): there is no
     other real set with ground truth here, so they are chosen on the pairs they are reported
-    on (the frontier also reports each choice's leave-one-pair-out error). OpenCV's own defaults
-    (scale step 0.8, 10 x 30 iterations per warp, lambda 0.15) are several times slower.
+    on (the frontier prints each pair's EPE beside the mean). OpenCV's own defaults (scale step
+    0.8, up to 300 iterations per warp) fail on 20 px motions at 320x240 and are many times
+    slower (docs/flow.md).
 
     A dict from :meth:`to_dict` written before ``gradient``, ``derivative`` and
     ``finest_level`` existed has none of them and means the scheme of its time:
