@@ -42,7 +42,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import ClassVar
+from collections.abc import Mapping
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -138,7 +139,8 @@ class TVL1Config(Config):
         return cls(scale_step=0.5, warps=3)
 
     @classmethod
-    def from_dict(cls, data, *, _where=None):
+    def from_dict(cls, data: Mapping[str, Any], *, _where: str | None = None) -> TVL1Config:
+        """As :meth:`Config.from_dict`, reading a pre-issue-20 dict as the IPOL scheme."""
         data = dict(data)
         if set(data) == _FIELDS_BEFORE_ISSUE_20:  # a whole dict written before the new fields
             data.update(gradient="warped", derivative=3, finest_level=0)
