@@ -485,7 +485,7 @@ def frontier(folder, repeats: int, image: str | None = None) -> dict | None:
         epes, times, dis_times = [], [], []
         for p in pairs:
             flow = np.asarray(fn(p["f0"], p["f1"]), np.float32)
-            ts: dict = {fn: [], dis_flow: []}
+            ts: dict = {fn: [], dis_flow: []}  # one key when fn is DIS: it times itself
             for _ in range(repeats):
                 for f in ts:
                     t = time.perf_counter()
