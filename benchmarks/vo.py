@@ -3,7 +3,7 @@
 
 Pairs (reference depth exact, as both methods need a source depth):
   * forest: frames (0, k) of a clean ``introspect_jax.world.simulate_sequence`` flight at
-    320x240 for several gaps k (motion sizes grow with k);
+    ``--size`` (320x240) for several gaps k (motion sizes grow with k);
   * planes: rendered textured planes (``introspect_jax.vo.synthetic``), three motions.
   OpenCV also gets the exact depth of the current frame (its RGB odometry masks the
   destination by depth; without it it refuses); ours does not.
@@ -13,10 +13,15 @@ Pairs (reference depth exact, as both methods need a source depth):
   test inside each level (``STOP``: a level ends at an accepted step that gains < 0.1 % of the
   cost, or at a rejected step shorter than 1e-4), the lever of issue 20.
 ``--part levers`` (not in ``all``): issue 20's levers on the alignment's time side by side on
-the same pairs, with cv2: points per level, the convergence test, three levels instead of four,
-and XLA:CPU's YNNPACK library fusions off (``align(..., library_fusions=False)``). Run it also
-under ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false`` (single-threaded XLA, as the flights'
-workers run): this op-bound program is faster without the intra-op thread pool.
+the same pairs, with cv2 (at the settings above, and with ``maxDepthDiff`` 0.5 m; each target
+against the better of the two): points per level, the convergence test, three levels instead
+of four, XLA:CPU's YNNPACK library fusions off (``align(..., library_fusions=False)``), and on
+the accuracy side the reference pixels within 2 px of a depth hole left out
+(``AlignConfig.depth_border``). Then the same on real texture when the EuRoC fragment is there:
+its rectified left -> right stereo pairs (752x480, SGBM depth; the exact motion is the
+calibrated baseline). Run it also under ``XLA_FLAGS=--xla_cpu_multi_thread_eigen=false``
+(single-threaded XLA, as the flights' workers run): this op-bound program is faster without
+the intra-op thread pool.
 Batched: ``align_batch`` pairs/s at batch 1, 8, 64 (one vmapped call per batch), both configs.
 Sequences: ``run_vo`` (monocular, first-frame stereo or exact depth fixes the scale) on a clean
 forest flight and on the planes sequence: ATE after sim(3) alignment, median relative
@@ -34,6 +39,7 @@ fraction of pixels with a VO estimate).
   python benchmarks/vo.py                 # everything (a few minutes on 2 cores)
   python benchmarks/vo.py --quick         # fewer pairs and frames
   python benchmarks/vo.py --images docs/images   # also writes vo_*.png sample figures
+  python benchmarks/vo.py --part levers --size 640x480   # the levers on larger pairs
 """
 
 from __future__ import annotations
@@ -277,8 +283,17 @@ def main(argv=None):
         default=Path(__file__).resolve().parents[1].parent / "shared/data/euroc_v1_01_micro",
         help="a EuRoC / ASL recording (the folder holding mav0/)",
     )
+    ap.add_argument(
+        "--size",
+        default="320x240",
+        help="WxH of the forest and plane pairs (each side divisible by 8: four levels)",
+    )
     args = ap.parse_args(argv)
-    size = (320, 240)
+    try:
+        size = tuple(int(v) for v in args.size.lower().split("x"))
+        assert len(size) == 2 and min(size) > 0
+    except (ValueError, AssertionError):
+        ap.error(f"--size: expected WxH such as 320x240, got {args.size!r}")
     gaps = (1, 3) if args.quick else (1, 2, 4, 8)
     print(
         f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), pairs at {size[0]}x{size[1]}"
@@ -337,7 +352,8 @@ def _euroc_part(args):
 
 
 # Issue 20's levers on the alignment's time: points per level, the convergence test, the
-# number of levels, and XLA:CPU's YNNPACK library fusions (off: its own emitters).
+# number of levels, and XLA:CPU's YNNPACK library fusions (off: its own emitters); and on its
+# accuracy: the reference pixels next to a depth hole left out (``depth_border``).
 LEVERS = (
     ("defaults (fixed count, 12000 points)", AlignConfig(), True),
     ("STOP, 12000 points", STOP, True),
@@ -352,27 +368,46 @@ LEVERS = (
     ("STOP, 3000 points", STOP.replace(points_per_level=3000), True),
     ("STOP, 3000 points, library fusions off", STOP.replace(points_per_level=3000), False),
     ("STOP, 3 levels (4, 6, 10 steps)", STOP.replace(num_levels=3, iterations=(4, 6, 10)), True),
+    ("defaults, depth border 2", AlignConfig(depth_border=2), True),
+    (
+        "STOP, 4000 points, depth border 2, library fusions off",
+        STOP.replace(points_per_level=4000, depth_border=2),
+        False,
+    ),
+    (
+        "STOP, 4000 points, depth border 2, quality test on level 2, library fusions off",
+        STOP.replace(points_per_level=4000, depth_border=2, quality_level=2),
+        False,
+    ),
+)
+
+
+# OpenCV in the levers' tables: at its defaults (the limits on motion raised, as everywhere
+# here) and with ``maxDepthDiff`` raised from 0.07 m to 0.5 m, which lets it match pixels on
+# the larger motions (the planes pairs); each target is taken against the better of the two.
+CV2_ROWS = (
+    ("cv2.Odometry (RGB)", {}),
+    ("cv2.Odometry (RGB), maxDepthDiff 0.5 m", {"max_depth_diff": 0.5}),
 )
 
 
 def bench_levers(pairs, repeats, levers=LEVERS):
-    """Rotation / translation errors and times per pair of cv2 and of each lever. The timings
-    are interleaved (each round times cv2 and every lever once on every pair), so that the
-    machine's drift, as large as the effects here, moves all of them alike; medians over the
-    rounds. Returns [(label, block sizes, errors (pairs, 2), ms (pairs,))]."""
+    """Rotation / translation errors and times per pair of cv2 (:data:`CV2_ROWS`) and of each
+    lever. The timings are interleaved (each round times cv2 and every lever once on every
+    pair), so that the machine's drift, as large as the effects here, moves all of them alike;
+    medians over the rounds. Returns [(label, block sizes, errors (pairs, 2), ms (pairs,))],
+    the cv2 rows first."""
     calls, errors = [], []  # per row: one timed callable per pair
-    cv_calls, cv_err = [], []
-    for p in pairs:
-        odo = make_odometry(p["K"])
-        ok, Rt = opencv_align(odo, p["image_ref"], p["depth_ref"], p["image_cur"], p["depth_cur"])
-        cv_err.append(pose_error(Rt, p["T_cur_ref"]) if ok else (np.inf, np.inf))
-        cv_calls.append(
-            lambda o=odo, q=p: opencv_align(
-                o, q["image_ref"], q["depth_ref"], q["image_cur"], q["depth_cur"]
-            )
-        )
-    calls.append(cv_calls)
-    errors.append(cv_err)
+    for _, kw in CV2_ROWS:
+        cv_calls, cv_err = [], []
+        for p in pairs:
+            odo = make_odometry(p["K"], **kw)
+            args = (p["image_ref"], p["depth_ref"], p["image_cur"], p["depth_cur"])
+            ok, Rt = opencv_align(odo, *args)
+            cv_err.append(pose_error(Rt, p["T_cur_ref"]) if ok else (np.inf, np.inf))
+            cv_calls.append(lambda o=odo, a=args: opencv_align(o, *a))
+        calls.append(cv_calls)
+        errors.append(cv_err)
     for _, cfg, lib in levers:
         f = functools.partial(align, config=cfg, library_fusions=lib)
         row_calls, row_err = [], []
@@ -395,24 +430,61 @@ def bench_levers(pairs, repeats, levers=LEVERS):
                 times[i, j, k] = time.perf_counter() - t
     med = 1e3 * np.median(times, axis=-1)
     h, w = pairs[0]["image_ref"].shape
-    blocks = [""] + [
+    blocks = [""] * len(CV2_ROWS) + [
         ", ".join(str(c.block_size(h >> lvl, w >> lvl)) for lvl in range(c.num_levels))
         for _, c, _ in levers
     ]
-    labels = ["cv2.Odometry (RGB)"] + [lab for lab, _, _ in levers]
+    labels = [lab for lab, _ in CV2_ROWS] + [lab for lab, _, _ in levers]
     return [(labels[i], blocks[i], np.array(errors[i], float), med[i]) for i in range(len(calls))]
 
 
-def _levers_part(args, size, gaps):
-    pairs = forest_pairs(gaps, size) + plane_pairs(size)
-    repeats = max(args.repeats, 9)
-    rows = bench_levers(pairs, repeats)
-    _, _, cv_e, cv_t = rows[0]
-    rot_cv, tr_cv = np.median(cv_e[:, 0]), np.median(cv_e[:, 1])
+def euroc_stereo_pairs(folder: Path, every: int = 5) -> list[dict]:
+    """Real-texture pairs with real depth and an exact motion: the rectified left -> right
+    images of every ``every``-th frame of a EuRoC recording (752x480). The motion is the
+    calibration's: ``T_right_left`` = a translation of ``-baseline`` along x (11.0 cm in
+    V1_01), no rotation. Depths by SGBM (``data.stereo.sgbm_depth``, the recording's own
+    stereo settings): of the left view for the reference (both methods), of the right view
+    for OpenCV's current frame (the pair mirrored left-right, so the right image is SGBM's
+    left). [] when the recording is absent."""
+    from introspect_jax.data.formats import open_sequence
+    from introspect_jax.data.stereo import sgbm_depth
+
+    if not (folder / "mav0").is_dir():
+        return []
+    seq = open_sequence(folder)
+    fx, b = float(seq.K[0, 0]), float(seq.baseline)
+    T = np.eye(4)
+    T[0, 3] = -b
+    pairs = []
+    for i in range(0, len(seq), every):
+        left, right = seq.rectified_pair(i)
+        mirror = lambda a: np.ascontiguousarray(a[:, ::-1])
+        d_left = sgbm_depth(left, right, fx, b, seq._stereo_cfg)
+        d_right = mirror(sgbm_depth(mirror(right), mirror(left), fx, b, seq._stereo_cfg))
+        pairs.append(
+            dict(
+                name=f"EuRoC frame {i} L->R",
+                image_ref=left.astype(np.float32) / 255.0,
+                depth_ref=d_left,
+                image_cur=right.astype(np.float32) / 255.0,
+                depth_cur=d_right,
+                K=seq.K,
+                T_cur_ref=T,
+            )
+        )
+    return pairs
+
+
+def _levers_table(rows):
+    """Prints :func:`bench_levers`' rows; the target is against the better cv2 row in each
+    of rotation, translation and time (the time ratio: to the faster cv2 row, pair by pair)."""
+    cv = rows[: len(CV2_ROWS)]
+    rot_cv = min(np.median(e[:, 0]) for _, _, e, _ in cv)
+    tr_cv = min(np.median(e[:, 1]) for _, _, e, _ in cv)
+    cv_t = np.min([t for _, _, _, t in cv], axis=0)
     print(
-        f"\nissue 20's levers, {len(pairs)} pairs ({', '.join(p['name'] for p in pairs)}), "
-        f"{repeats} interleaved rounds; target: ms <= cv2's with rot and trans <= half of "
-        "cv2's medians (a failed cv2 pair counts as an infinite error)"
+        f"(target against the better cv2 row: rotation <= {rot_cv / 2:.4f} deg, translation "
+        f"<= {100 * tr_cv / 2:.2f} cm, time <= the faster cv2's on the same pair)"
     )
     print(
         "| config | blocks (px, fine to coarse) | rot (deg), median / max | trans (cm), median | "
@@ -423,13 +495,38 @@ def _levers_part(args, size, gaps):
         rot, tr, t = np.median(err[:, 0]), np.median(err[:, 1]), np.median(ts)
         ratio = np.median(ts / cv_t)
         met = ""
-        if not label.startswith("cv2"):
+        if label.startswith("cv2"):
+            fails = int(np.sum(~np.isfinite(err[:, 0])))
+            label += f" ({fails} of {len(err)} pairs failed)" if fails else ""
+        else:
             ok = ratio <= 1.0 and rot <= rot_cv / 2 and tr <= tr_cv / 2
             met = "met" if ok else "not met"
         print(
             f"| {label} | {blocks} | {rot:.3f} / {np.max(err[:, 0]):.3f} | {100 * tr:.2f} | "
             f"{t:.1f} | {ratio:.2f} | {met} |"
         )
+
+
+def _levers_part(args, size, gaps):
+    pairs = forest_pairs(gaps, size) + plane_pairs(size)
+    repeats = max(args.repeats, 9)
+    print(
+        f"\nissue 20's levers, {len(pairs)} pairs ({', '.join(p['name'] for p in pairs)}), "
+        f"{repeats} interleaved rounds; target: ms <= cv2's with rot and trans <= half of "
+        "cv2's medians (a failed cv2 pair counts as an infinite error)"
+    )
+    _levers_table(bench_levers(pairs, repeats))
+    real = euroc_stereo_pairs(args.euroc)
+    if not real:
+        print(f"\n(no EuRoC recording at {args.euroc}: the real-texture pairs are skipped)")
+        return
+    h, w = real[0]["image_ref"].shape
+    print(
+        f"\nreal texture: {len(real)} EuRoC stereo pairs ({args.euroc.name}, rectified left -> "
+        f"right, {w}x{h}, SGBM depth, the exact motion: the {100 * -real[0]['T_cur_ref'][0, 3]:.1f}"
+        f" cm baseline), {repeats} interleaved rounds"
+    )
+    _levers_table(bench_levers(real, repeats, (LEVERS[0], LEVERS[4], LEVERS[-3], LEVERS[-2])))
 
 
 def _pairs_part(args, size, gaps):

@@ -32,6 +32,32 @@ def test_umeyama_and_ate_recover_a_similarity():
         ate(T_est, T_gt, align="bogus")
 
 
+def test_pose_error_is_the_rotation_angle_to_float32_rounding():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(5)
+    for deg in (1e-4, 1e-3, 0.01, 0.1, 3.0, 90.0, 179.0):
+        axis = rng.standard_normal(3)
+        delta = np.eye(4)
+        delta[:3, :3] = Rotation.from_rotvec(
+            np.radians(deg) * axis / np.linalg.norm(axis)
+        ).as_matrix()
+        delta[:3, 3] = rng.standard_normal(3)
+        T_true = np.eye(4)
+        T_true[:3, :3] = Rotation.random(random_state=int(rng.integers(1000))).as_matrix()
+        T_true[:3, 3] = rng.standard_normal(3)
+        rot, tr = pose_error(T_true @ delta, T_true)
+        want = np.degrees(Rotation.from_matrix(delta[:3, :3]).magnitude())  # scipy: quaternion
+        # float64 throughout: ~1e-13 deg of rounding (atan2 is well conditioned everywhere).
+        assert rot == pytest.approx(want, abs=1e-9) and tr == pytest.approx(
+            np.linalg.norm(delta[:3, 3]), rel=1e-9
+        )
+        # A float32 pose: R is orthonormal to ~1e-7 only, which moves the angle by ~1e-7 rad
+        # (6e-6 deg); arccos of the trace alone turned that into up to ~0.02 deg.
+        rot32, _ = pose_error((T_true @ delta).astype(np.float32), T_true)
+        assert rot32 == pytest.approx(want, abs=5e-5), (deg, rot32)
+
+
 def test_local_map_backprojects_with_variance():
     K = syn.default_K(16, 12)
     idepth = np.zeros((12, 16), np.float32)

@@ -239,3 +239,26 @@ def test_bad_arguments_raise():
         AlignConfig(iterations=(1, 2))
     with pytest.raises(ValueError, match="T_init"):
         align(img, img, img, K, T_init=np.eye(3))
+
+
+@pytest.mark.parametrize("border", [1, 2])
+def test_erode_depth_matches_scipy_binary_erosion(border):
+    import scipy.ndimage
+
+    rng = np.random.default_rng(border)
+    idepth = np.where(rng.random((3, 17, 23)) < 0.8, rng.uniform(0.1, 2.0, (3, 17, 23)), 0.0)
+    idepth = idepth.astype(np.float32)
+    var = rng.uniform(0.01, 0.1, idepth.shape).astype(np.float32) * (idepth > 0)
+    f = jax.jit(ph.erode_depth, static_argnames="border")
+    batched = jax.vmap(lambda d, v: ph.erode_depth(d, v, border))(idepth, var)
+    for i in range(3):
+        kept = scipy.ndimage.binary_erosion(
+            idepth[i] > 0, np.ones((2 * border + 1,) * 2, bool), border_value=1
+        )
+        for d, v in (f(idepth[i], var[i], border=border), (batched[0][i], batched[1][i])):
+            np.testing.assert_array_equal(np.asarray(d), np.where(kept, idepth[i], 0.0))
+            np.testing.assert_array_equal(np.asarray(v), np.where(kept, var[i], 0.0))
+    same = ph.erode_depth(jnp.asarray(idepth[0]), jnp.asarray(var[0]), 0)
+    np.testing.assert_array_equal(np.asarray(same[0]), idepth[0])
+    with pytest.raises(ValueError, match="depth_border"):
+        AlignConfig(depth_border=-1)

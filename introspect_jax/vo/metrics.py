@@ -58,10 +58,19 @@ def ate(T_w_c_est: np.ndarray, T_w_c_gt: np.ndarray, *, align: str = "sim3") -> 
 
 
 def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
-    """(rotation error in degrees, translation error in metres) of ``T_true^-1 T_est``."""
+    """(rotation error in degrees, translation error in metres) of ``E = T_true^-1 T_est``.
+
+    The angle is ``atan2(sin, cos)`` of ``E``'s rotation block: ``sin`` from its antisymmetric
+    part (``R - R^T = 2 sin(angle) [axis]x``), ``cos = (trace - 1) / 2``. Not ``arccos`` of the
+    cosine alone: near zero that turns the rounding of a float32 pose (``R`` orthonormal only
+    to ~1e-7, which moves the trace by as much) into an angle of ~sqrt(1e-7) rad ~ 0.02 deg,
+    a floor that hid every error below it; the antisymmetric part moves by ~1e-7 rad.
+    """
     E = np.linalg.inv(np.asarray(T_true, np.float64)) @ np.asarray(T_est, np.float64)
-    c = np.clip((np.trace(E[:3, :3]) - 1) / 2, -1.0, 1.0)
-    return float(np.degrees(np.arccos(c))), float(np.linalg.norm(E[:3, 3]))
+    R = E[:3, :3]
+    sin = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    cos = (np.trace(R) - 1.0) / 2.0
+    return float(np.degrees(np.arctan2(sin, cos))), float(np.linalg.norm(E[:3, 3]))
 
 
 def idepth_error(idepth: np.ndarray, depth_gt: np.ndarray) -> tuple[float, float]:

@@ -20,15 +20,21 @@ def make_odometry(
     max_depth: float = 50.0,
     max_translation: float = 1.0,
     max_rotation_deg: float = 30.0,
+    max_depth_diff: float | None = None,
     iter_counts=None,
 ):
     """A configured ``cv2.Odometry`` (RGB). The default per-pair limits of OpenCV (0.15 m,
-    15 degrees) are raised so that large test motions are not refused outright."""
+    15 degrees) are raised so that large test motions are not refused outright.
+    ``max_depth_diff`` (metres; None keeps OpenCV's 0.07) is the largest difference between a
+    warped source depth and the destination depth at which a pixel still counts as matched:
+    0.5 lets it converge on motions (and depth errors) larger than 7 cm."""
     s = cv2.OdometrySettings()
     s.setCameraMatrix(np.asarray(K, np.float32))
     s.setMaxDepth(float(max_depth))
     s.setMaxTranslation(float(max_translation))
     s.setMaxRotation(float(max_rotation_deg))
+    if max_depth_diff is not None:
+        s.setMaxDepthDiff(float(max_depth_diff))
     if iter_counts is not None:
         s.setIterCounts(np.asarray(iter_counts, np.int32).reshape(-1, 1))
     return cv2.Odometry(cv2.OdometryType_RGB, s, cv2.OdometryAlgoType_COMMON)

@@ -9,6 +9,7 @@ perturbation ``T <- exp(xi) T``.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -78,6 +79,30 @@ def idepth_pyramid(
         v2 = jnp.where(ok, n / jnp.where(ok, siv, 1.0), 0.0)
         out.append((d2, v2))
     return out
+
+
+def erode_depth(idepth: jax.Array, idepth_var: jax.Array, border: int):
+    """Inverse depth and variance with every pixel within ``border`` pixels (Chebyshev) of a
+    pixel of unknown depth (``idepth <= 0``) set unknown, as RGB-D odometry erodes its depth
+    mask: at a hole's rim (a silhouette against the sky, a depth shadow) a pixel's intensity
+    mixes the surface with what lies behind it. The image's own edge is not a hole.
+
+    Args:
+      idepth, idepth_var: (H, W) float32, 0 where unknown. border: >= 0 (0: unchanged).
+
+    Returns:
+      ``(idepth, idepth_var)``, (H, W) float32 each.
+    """
+    if border == 0:
+        return idepth, idepth_var
+    H, W = idepth.shape
+    # "All known in the window" as a separable min over shifted copies (padded with "known",
+    # so that the image's edge does not count): a few fused loops, where XLA:CPU's
+    # reduce_window took 0.7 ms at 320x240.
+    known = jnp.pad(idepth > 0, border, constant_values=True)
+    rows = functools.reduce(jnp.logical_and, [known[k : k + H] for k in range(2 * border + 1)])
+    kept = functools.reduce(jnp.logical_and, [rows[:, k : k + W] for k in range(2 * border + 1)])
+    return jnp.where(kept, idepth, 0.0), jnp.where(kept, idepth_var, 0.0)
 
 
 class Points(NamedTuple):

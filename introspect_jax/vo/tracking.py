@@ -74,6 +74,7 @@ class AlignConfig(Config):
         "min_good_area": "[0, 1]",
         "min_points": ">= 0",
         "var_weight": ">= 0",
+        "depth_border": ">= 0",
         "default_idepth_var": ">= 0",
     }
 
@@ -121,6 +122,15 @@ class AlignConfig(Config):
     var_weight: float = 1.0
     # Inverse-depth variance assumed when ``idepth_var_ref`` is None, 1/m^2.
     default_idepth_var: float = 0.0
+    # Reference pixels within this many pixels of one without depth are not used, on every
+    # level (``photometric.erode_depth``: RGB-D odometry's eroded depth mask; at a silhouette
+    # against a sky without depth the intensity mixes the two surfaces). 0 = off, for sparse
+    # or speckled depth: a semi-dense map (every pixel borders unknown ones) or SGBM stereo.
+    # Measured (``benchmarks/vo.py --part levers``): 2 lowers the median rotation error on the
+    # 320x240 forest and plane pairs from 0.018 to 0.005 deg (defaults) and from 0.022 to
+    # 0.007 (4000 points, the convergence test), and raises it on EuRoC's stereo pairs, whose
+    # SGBM holes are speckled, from 0.054 to 0.98 deg.
+    depth_border: int = 0
 
     def __post_init__(self):  # after Config's type and RANGES checks
         if not 0 <= self.quality_level < self.num_levels:
@@ -412,7 +422,7 @@ def _align(image_ref, idepth_ref, image_cur, K, idepth_var_ref, T_init, cfg: Ali
     num_points = jnp.int32(0)
     for lvl in reversed(range(L)):
         K_l = scale_intrinsics(K, lvl)
-        d_l, v_l = dep_pyr[lvl]
+        d_l, v_l = ph.erode_depth(*dep_pyr[lvl], cfg.depth_border)
         pts = ph.select_points(
             ref_pyr[lvl], d_l, v_l, K_l, block=cfg.block_size(*d_l.shape), min_grad=cfg.min_grad
         )
@@ -435,7 +445,9 @@ def _align(image_ref, idepth_ref, image_cur, K, idepth_var_ref, T_init, cfg: Ali
     # Quality on all semi-dense pixels of one level (LSD-SLAM's good/bad counts).
     q = cfg.quality_level
     K_q = scale_intrinsics(K, q)
-    dense = ph.dense_points(ref_pyr[q], *dep_pyr[q], K_q, min_grad=cfg.min_grad)
+    dense = ph.dense_points(
+        ref_pyr[q], *ph.erode_depth(*dep_pyr[q], cfg.depth_border), K_q, min_grad=cfg.min_grad
+    )
     res = ph.residuals(T, dense, q_stack, K_q, sigma_i=cfg.sigma_i, huber=cfg.huber)
     good = res.valid & (res.r**2 < cfg.max_diff_constant + cfg.max_diff_grad_mult * res.grad2)
     n_good = jnp.sum(good)
