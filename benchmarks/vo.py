@@ -442,25 +442,29 @@ def euroc_stereo_pairs(folder: Path, every: int = 5) -> list[dict]:
     """Real-texture pairs with real depth and an exact motion: the rectified left -> right
     images of every ``every``-th frame of a EuRoC recording (752x480). The motion is the
     calibration's: ``T_right_left`` = a translation of ``-baseline`` along x (11.0 cm in
-    V1_01), no rotation. Depths by SGBM (``data.stereo.sgbm_depth``, the recording's own
-    stereo settings): of the left view for the reference (both methods), of the right view
+    V1_01), no rotation. Depths by SGBM (``data.stereo.sgbm_depth``, the default
+    ``StereoConfig``): of the left view for the reference (both methods), of the right view
     for OpenCV's current frame (the pair mirrored left-right, so the right image is SGBM's
     left). [] when the recording is absent."""
     from introspect_jax.data.formats import open_sequence
-    from introspect_jax.data.stereo import sgbm_depth
+    from introspect_jax.data.stereo import StereoConfig, sgbm_depth
 
     if not (folder / "mav0").is_dir():
         return []
-    seq = open_sequence(folder)
+    stereo = StereoConfig()
+    seq = open_sequence(folder, stereo=stereo)
     fx, b = float(seq.K[0, 0]), float(seq.baseline)
     T = np.eye(4)
     T[0, 3] = -b
+
+    def mirror(a):
+        return np.ascontiguousarray(a[:, ::-1])
+
     pairs = []
     for i in range(0, len(seq), every):
         left, right = seq.rectified_pair(i)
-        mirror = lambda a: np.ascontiguousarray(a[:, ::-1])
-        d_left = sgbm_depth(left, right, fx, b, seq._stereo_cfg)
-        d_right = mirror(sgbm_depth(mirror(right), mirror(left), fx, b, seq._stereo_cfg))
+        d_left = seq.stereo_depth(i)
+        d_right = mirror(sgbm_depth(mirror(right), mirror(left), fx, b, stereo))
         pairs.append(
             dict(
                 name=f"EuRoC frame {i} L->R",
