@@ -81,7 +81,9 @@ def idepth_pyramid(
     return out
 
 
-def erode_depth(idepth: jax.Array, idepth_var: jax.Array, border: int):
+def erode_depth(
+    idepth: jax.Array, idepth_var: jax.Array, border: int
+) -> tuple[jax.Array, jax.Array]:
     """Inverse depth and variance with every pixel within ``border`` pixels (Chebyshev) of a
     pixel of unknown depth (``idepth <= 0``) set unknown, as RGB-D odometry erodes its depth
     mask: at a hole's rim (a silhouette against the sky, a depth shadow) a pixel's intensity
