@@ -37,8 +37,9 @@ after a warm-up (compilation excluded), wall clock, this machine.
 
 Frontier (``--frontier``): ours on the four real Middlebury pairs over a grid of the settings
 that trade time for accuracy (scale step x warps x iterations per warp, the pyramid as deep
-as ``min_size`` allows; four of them stopping one level above full size, ``finest_level=1``),
-the presets and the derivative ablation, each setting's mean EPE against its time per pair
+as ``min_size`` allows; four of them stopping one level above full size, ``finest_level=1``;
+ten with the dual carried across levels, ``warm_dual=True``), the presets and the derivative
+ablation, each setting's mean EPE against its time per pair
 divided by DIS medium's, DIS timed call for call beside every setting (the machine's speed
 drifts; the ratio much less); the Pareto front is printed with each pair's EPE and, with
 ``--image``, plotted. The settings are chosen on these four pairs, the
@@ -437,6 +438,19 @@ FRONTIER_STEPS = (0.5, 0.65, 0.8)
 FRONTIER_WARPS = (2, 3, 5, 8)
 FRONTIER_ITERATIONS = (5, 10, 20)
 FRONTIER_FINEST = ((0.5, 3), (0.5, 5), (0.65, 3), (0.65, 5))  # (step, warps), finest level 1
+# (step, warps, iterations) with the dual carried across levels (``warm_dual=True``).
+FRONTIER_WARM = (
+    (0.5, 3, 5),
+    (0.5, 3, 7),
+    (0.5, 3, 10),
+    (0.65, 2, 10),
+    (0.65, 3, 5),
+    (0.65, 3, 10),
+    (0.65, 4, 10),
+    (0.65, 5, 10),
+    (0.8, 3, 10),
+    (0.8, 4, 10),
+)
 
 
 def frontier_settings() -> list[tuple[str, TVL1Config]]:
@@ -454,6 +468,9 @@ def frontier_settings() -> list[tuple[str, TVL1Config]]:
     for step, warps in FRONTIER_FINEST:
         c = base.replace(scale_step=step, warps=warps, finest_level=1)
         out.append((f"step {step}, {warps} warps, 10 it, finest level 1", c))
+    for step, warps, it in FRONTIER_WARM:
+        c = base.replace(scale_step=step, warps=warps, iterations=it, warm_dual=True)
+        out.append((f"step {step}, {warps} warps, {it} it, warm dual", c))
     return out
 
 
@@ -557,7 +574,13 @@ def _plot_frontier(rows, front, peers, path):
     fig, ax = plt.subplots(figsize=(7.5, 4.8), dpi=110)
     colours = {step: c for step, c in zip(FRONTIER_STEPS, ("C0", "C1", "C2"), strict=True)}
     for step, c in colours.items():
-        sel = [r for r in rows if r["config"]["scale_step"] == step and "warps" in r["label"]]
+        sel = [
+            r
+            for r in rows
+            if r["config"]["scale_step"] == step
+            and "warps" in r["label"]
+            and not r["config"]["warm_dual"]
+        ]
         for warps, marker in zip(FRONTIER_WARPS, "^so*", strict=True):
             pts = [r for r in sel if r["config"]["warps"] == warps]
             ax.scatter(
@@ -572,6 +595,10 @@ def _plot_frontier(rows, front, peers, path):
     lv = [r for r in rows if r["label"].endswith("finest level 1")]
     ax.scatter(
         [r["ratio"] for r in lv], [r["epe"] for r in lv], c="grey", marker="x", label="finest 1"
+    )
+    wd = [r for r in rows if r["config"]["warm_dual"]]
+    ax.scatter(
+        [r["ratio"] for r in wd], [r["epe"] for r in wd], c="k", marker=".", label="warm dual"
     )
     marks = zip(rows[:3], ("k", "m", "brown"), ("defaults", "fast", "ipol"), strict=True)
     for r, edge, name in marks:

@@ -112,11 +112,13 @@ def test_markers_from_before_the_new_tvl1_fields_keep_their_meaning(tmp_path):
         )
         return folder
 
-    old_fields = ("gradient", "derivative", "finest_level")
+    old_fields = ("gradient", "derivative", "finest_level", "warm_dual")
     pipeline = ExtractConfig()  # the pipelines' default: the IPOL scheme of record
     assert pipeline.tvl1 == TVL1Config.ipol()
     # A marker written before the fields existed, by the same settings: still current.
     assert _stale(marker(pipeline, old_fields), "s", pipeline) is None
+    # ... and one written before warm_dual alone (its default, False, is the scheme then).
+    assert _stale(marker(pipeline, ("warm_dual",)), "s", pipeline) is None
     # The same marker against the library's newer default scheme: made otherwise, redone.
     mixed = ExtractConfig(tvl1=TVL1Config.ipol().replace(gradient="mixed", derivative=5))
     assert "tvl1" in _stale(marker(pipeline, old_fields), "s", mixed)

@@ -209,9 +209,13 @@ def test_config_json_round_trip_and_pyramid():
 
 def test_config_dicts_from_before_the_new_fields_mean_the_old_scheme():
     old = TVL1Config.ipol().to_dict()
-    for k in ("gradient", "derivative", "finest_level"):
+    for k in ("gradient", "derivative", "finest_level", "warm_dual"):
         del old[k]
     assert TVL1Config.from_dict(old) == TVL1Config.ipol()
+    # One written after those three but before warm_dual: its scheme restarted the dual.
+    before_warm = TVL1Config().to_dict()
+    del before_warm["warm_dual"]
+    assert TVL1Config.from_dict(before_warm) == TVL1Config()
     # A partial dict (a user's overrides) takes the current defaults for what it leaves out.
     assert TVL1Config.from_dict({"warps": 3}) == TVL1Config(warps=3)
     with pytest.raises(ValueError, match="gradient"):
@@ -230,6 +234,36 @@ def test_finest_level_solves_coarser_and_upsamples():
     # Beyond the pyramid's depth it stops at the coarsest level.
     deep = np.asarray(tvl1_jit(f0, f1, config=SMALL.replace(finest_level=9)))
     assert deep.shape == (H, W, 2) and np.all(np.isfinite(deep))
+
+
+def test_upsample_dual_is_a_linear_resize():
+    rng = np.random.default_rng(8)
+    p = tuple(jnp.asarray(rng.uniform(-0.7, 0.7, (13, 19)), jnp.float32) for _ in range(4))
+    for shape in ((20, 29), (26, 38)):  # step 0.65 and 0.5
+        got = jax.jit(tvl1_mod._upsample_dual, static_argnums=1)(p, shape)
+        for g, q in zip(got, p, strict=True):
+            # jax.image.resize (a dense kernel per axis) against two taps per axis: the same
+            # weights, summed in another order, on values <= 0.7: a few ulp (~1e-7).
+            ref = tvl1_mod._resize(q, shape)
+            np.testing.assert_allclose(np.asarray(g), np.asarray(ref), atol=2e-6)
+        # a convex combination of unit-bounded duals stays unit-bounded
+        norm = np.hypot(np.asarray(got[0]), np.asarray(got[1]))
+        assert norm.max() <= np.hypot(np.asarray(p[0]), np.asarray(p[1])).max() + 1e-6
+
+
+def test_warm_dual_carries_the_dual_across_levels():
+    f0, f1, gt, inside = make_pair(lambda x, y: (2.4 + 0 * x, 1.3 + 0 * y), seed=4)
+    assert not TVL1Config().warm_dual and not TVL1Config.ipol().warm_dual  # off by default
+    cfg = SMALL.replace(warm_dual=True)
+    warm = np.asarray(tvl1_jit(f0, f1, config=cfg))
+    cold = np.asarray(tvl1_jit(f0, f1, config=SMALL))
+    assert epe(warm, gt, inside) < 0.2
+    assert np.abs(warm - cold).max() > 1e-3  # the finest level started from another dual
+    batched = np.asarray(tvl1_batch(np.stack([f0, f1]), np.stack([f1, f0]), config=cfg))
+    # jit vs vmap: different programs, a few ulp apart per iteration, amplified as in
+    # test_eager_jit_vmap_identical (<= 5e-4).
+    np.testing.assert_allclose(batched[0], warm, atol=5e-4)
+    assert TVL1Config.from_dict(cfg.to_dict()) == cfg
 
 
 def test_five_point_derivative_matches_scipy():

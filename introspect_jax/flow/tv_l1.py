@@ -47,6 +47,7 @@ from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.typing import ArrayLike
 
 from introspect_jax.configs import Config
@@ -119,6 +120,15 @@ class TVL1Config(Config):
     # Finest level solved: 0 = full size; k > 0 solves down to level k and upsamples its flow
     # to full size (DIS's ``finest_scale``; the fast end of the frontier).
     finest_level: int = 0
+    # Start each level's dual variables (p) from the coarser level's, upsampled, instead of 0
+    # (IPOL and OpenCV restart them at every scale). The dual is the flow's normalised
+    # gradient direction, |p| <= 1: it needs no rescaling, and a linear upsampling keeps
+    # |p| <= 1. Off by default (the figures of record are the restarting scheme's). On the
+    # Middlebury pairs it lowers the mean EPE at every setting tried, most at few iterations
+    # (0.2164 -> 0.2148 px at the defaults, 0.2470 -> 0.2373 at ``fast()``, 0.2734 -> 0.2516 at
+    # 3 warps x 5 iterations) for 3-7 % more time; at equal time the gain is 1-2 % of EPE
+    # (docs/flow.md).
+    warm_dual: bool = False
 
     @classmethod
     def ipol(cls) -> TVL1Config:
@@ -364,6 +374,29 @@ def _solve_level(i0, i1, ix, iy, u, p, config: TVL1Config):
     return jax.lax.fori_loop(0, config.warps, one_warp, (u, p))
 
 
+def _linear_taps(n_in: int, n_out: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Static indices and weight of linear interpolation from ``n_in`` to ``n_out`` samples,
+    pixel centres aligned (``jax.image.resize``'s convention), the border replicated."""
+    src = np.clip((np.arange(n_out) + 0.5) * (n_in / n_out) - 0.5, 0.0, n_in - 1.0)
+    i0 = np.floor(src).astype(np.int32)
+    i1 = np.minimum(i0 + 1, n_in - 1)
+    return i0, i1, (src - i0).astype(np.float32)
+
+
+def _upsample_dual(p: tuple[jax.Array, ...], shape: tuple[int, int]) -> tuple[jax.Array, ...]:
+    """The dual planes, resized to ``shape`` by separable linear interpolation: two gathers
+    per axis on the stacked planes (a resize by ``jax.image.resize`` is a dense matrix
+    product per axis, a few times the cost for four planes). A convex combination of duals
+    keeps ``|p| <= 1``."""
+    q = jnp.stack(p)  # (4, h, w)
+    r0, r1, wr = _linear_taps(q.shape[1], shape[0])
+    c0, c1, wc = _linear_taps(q.shape[2], shape[1])
+    wr, wc = wr[None, :, None], wc[None, None, :]
+    q = q[:, r0] * (1.0 - wr) + q[:, r1] * wr
+    q = q[:, :, c0] * (1.0 - wc) + q[:, :, c1] * wc
+    return tuple(q)
+
+
 def _upsample_flow(u: jax.Array, shape: tuple[int, int]) -> jax.Array:
     """(h, w, 2) flow resized to ``shape`` with its vectors scaled to the new pixels."""
     (hc, wc), (hf, wf) = u.shape[:2], shape
@@ -412,14 +445,18 @@ def tvl1(frame0: ArrayLike, frame1: ArrayLike, *, config: TVL1Config | None = No
 
     u = jnp.zeros((*shapes[-1], 2), jnp.float32)
     finest = min(config.finest_level, len(shapes) - 1)
+    p = None  # the dual of the level solved last
     for level in range(len(shapes) - 1, finest - 1, -1):
         l0, l1 = pyr0[level], pyr1[level]
         if u.shape[:2] != l0.shape:
             u = _upsample_flow(u, l0.shape)
         # "warped": I1's derivative, sampled at each warp; "mixed": I0's, averaged in there.
         ix, iy = _centred_gradient(l1 if config.gradient == "warped" else l0, config.derivative)
-        zeros = jnp.zeros(l0.shape, jnp.float32)
-        p = (zeros, zeros, zeros, zeros)
+        if config.warm_dual and p is not None:
+            p = _upsample_dual(p, l0.shape)  # the coarser level's dual
+        else:
+            zeros = jnp.zeros(l0.shape, jnp.float32)
+            p = (zeros, zeros, zeros, zeros)
         (u1, u2), p = _solve_level(l0, l1, ix, iy, (u[..., 0], u[..., 1]), p, config)
         u = jnp.stack([u1, u2], axis=-1)
     if u.shape[:2] != i0.shape:
