@@ -530,7 +530,13 @@ def _levers_part(args, size, gaps):
         f"right, {w}x{h}, SGBM depth, the exact motion: the {100 * -real[0]['T_cur_ref'][0, 3]:.1f}"
         f" cm baseline), {repeats} interleaved rounds"
     )
-    _levers_table(bench_levers(real, repeats, (LEVERS[0], LEVERS[4], LEVERS[-3], LEVERS[-2])))
+    on_real = (
+        "defaults (fixed count, 12000 points)",
+        "STOP, 4000 points, library fusions off",
+        "defaults, depth border 2",
+        "STOP, 4000 points, depth border 2, library fusions off",
+    )
+    _levers_table(bench_levers(real, repeats, tuple(lv for lv in LEVERS if lv[0] in on_real)))
 
 
 def _pairs_part(args, size, gaps):

@@ -417,12 +417,13 @@ def _align(image_ref, idepth_ref, image_cur, K, idepth_var_ref, T_init, cfg: Ali
     L = cfg.num_levels
     ref_pyr = ph.image_pyramid(image_ref, L)
     cur_pyr = ph.image_pyramid(image_cur, L)
-    dep_pyr = ph.idepth_pyramid(d, var, L)
+    # With ``depth_border``, every level's depth mask eroded once (selection and quality alike).
+    dep_pyr = [ph.erode_depth(*dv, cfg.depth_border) for dv in ph.idepth_pyramid(d, var, L)]
     accepted = jnp.int32(0)
     num_points = jnp.int32(0)
     for lvl in reversed(range(L)):
         K_l = scale_intrinsics(K, lvl)
-        d_l, v_l = ph.erode_depth(*dep_pyr[lvl], cfg.depth_border)
+        d_l, v_l = dep_pyr[lvl]
         pts = ph.select_points(
             ref_pyr[lvl], d_l, v_l, K_l, block=cfg.block_size(*d_l.shape), min_grad=cfg.min_grad
         )
@@ -445,9 +446,7 @@ def _align(image_ref, idepth_ref, image_cur, K, idepth_var_ref, T_init, cfg: Ali
     # Quality on all semi-dense pixels of one level (LSD-SLAM's good/bad counts).
     q = cfg.quality_level
     K_q = scale_intrinsics(K, q)
-    dense = ph.dense_points(
-        ref_pyr[q], *ph.erode_depth(*dep_pyr[q], cfg.depth_border), K_q, min_grad=cfg.min_grad
-    )
+    dense = ph.dense_points(ref_pyr[q], *dep_pyr[q], K_q, min_grad=cfg.min_grad)
     res = ph.residuals(T, dense, q_stack, K_q, sigma_i=cfg.sigma_i, huber=cfg.huber)
     good = res.valid & (res.r**2 < cfg.max_diff_constant + cfg.max_diff_grad_mult * res.grad2)
     n_good = jnp.sum(good)
